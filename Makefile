@@ -1,0 +1,42 @@
+# Himalaya Cooker: set-up, cook, test, bench. Every target installs what it needs.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SAMPLE_GLTF := build/samples/sample_scene.gltf
+SAMPLE_OUT := build/samples/sample_scene.hscene
+
+.PHONY: venv system-deps shaders cook test bench fuzz lint clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+system-deps:
+	@bash scripts/system-deps.sh
+
+cook: venv
+	@test -f $(SAMPLE_GLTF) || $(PY) samples/make_sample_scene.py $(SAMPLE_GLTF)
+	$(VENV)/bin/himalaya-cook cook $(SAMPLE_GLTF) -o $(SAMPLE_OUT)
+	$(VENV)/bin/himalaya-cook inspect $(SAMPLE_OUT)
+
+# pytest exits 5 when it collected no test: that is a failure here, not a pass.
+test: venv system-deps
+	@$(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+bench: venv system-deps
+	$(PY) -m benchmarks.run --out build/bench
+
+fuzz: venv
+	$(PY) -m tests.fuzz_cli --cases 100000
+
+lint: venv
+	$(VENV)/bin/ruff check cooker runtime tests samples benchmarks
+
+clean:
+	rm -rf build

@@ -1,0 +1,40 @@
+"""Himalaya runtime: read cooked `.hscene` files and (optionally) put them on a Vulkan device.
+
+`runtime.open` and the vertex-layout helpers never import Vulkan; the GPU side lives in
+`runtime.device` and is imported on first use of `runtime.Device`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from . import format
+from .scene import (
+    Scene,
+    SceneFormatError,
+    VertexAttribute,
+    VertexBinding,
+    attribute_descriptions,
+    binding_description,
+    open,
+)
+
+__all__ = [
+    "Scene",
+    "SceneFormatError",
+    "VertexAttribute",
+    "VertexBinding",
+    "attribute_descriptions",
+    "binding_description",
+    "format",
+    "open",
+]
+
+
+def __getattr__(name: str) -> Any:
+    # The Vulkan side is heavy and optional: import it only when asked for.
+    if name in ("Device", "GpuScene", "DeviceError"):
+        from . import device
+
+        return getattr(device, name)
+    raise AttributeError(f"module 'runtime' has no attribute {name!r}")

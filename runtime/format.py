@@ -1,0 +1,234 @@
+"""The `.hscene` on-disk ABI, defined once.
+
+The cooker imports this module to write a scene file and the runtime imports it to read one;
+nothing else describes the layout. `docs/FORMAT.md` documents the same bytes in prose.
+
+Invariants (checked by `runtime.scene.open` and by the tests):
+
+* Little-endian everywhere; every dtype below is explicit `<`.
+* The file is ``[Header][SectionEntry x section_count][pad][section 0][pad][section 1]...``.
+  Every section starts at a multiple of ``SECTION_ALIGNMENT`` (256) bytes; every padding byte,
+  between sections and after the section table, is zero.
+* ``Header.file_size`` equals the file's length; the last section ends exactly at the file end.
+* ``Header.header_crc`` is the CRC-32 of the header (with ``header_crc`` itself zeroed) followed by
+  the section table; each section's ``crc`` is the CRC-32 of its bytes. CRC-32 detects every
+  single-bit and every burst error up to 32 bits, which is the corruption model we design for.
+* Each section kind appears at most once, sections are stored in ascending offset order and
+  ``byte_size == count * stride`` (the metadata section has stride 1).
+* Meshes tile the vertex and index arrays in table order: mesh k's ranges start where mesh k-1's
+  end, and together they cover both arrays exactly.
+* A mesh's indices are local to its own vertex range, ``0 .. vertex_count-1``: a BLAS geometry whose
+  vertex address is offset to the mesh's first vertex reads them as they are.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+
+MAGIC = b"HSCENE\x00\x1a"
+"""Eight bytes: a name, a NUL that stops C string functions and ^Z that stops DOS ``type``."""
+
+FORMAT_VERSION = 1
+SECTION_ALIGNMENT = 256
+FILE_EXTENSION = ".hscene"
+
+
+class HeaderFlags(enum.IntFlag):
+    """Bits of ``Header.flags``."""
+
+    MORTON_ORDER = 1 << 0
+    """Triangles within each mesh and the TLAS instances are in Morton (Z-curve) order."""
+
+
+class SectionKind(enum.IntEnum):
+    """Kinds of section; the numbers are ABI."""
+
+    VERTICES = 1
+    INDICES = 2
+    MESHES = 3
+    INSTANCES = 4
+    GROUPS = 5
+    GEOMETRIES = 6
+    TLAS_INSTANCES = 7
+    MATERIALS = 8
+    METADATA = 9
+
+
+HEADER_DTYPE = np.dtype(
+    [
+        ("magic", "S8"),
+        ("version", "<u4"),
+        ("flags", "<u4"),
+        ("file_size", "<u8"),
+        ("section_count", "<u4"),
+        ("header_crc", "<u4"),
+        ("input_hash", "S32"),  # SHA-256 of every input byte and the canonical options
+    ]
+)
+assert HEADER_DTYPE.itemsize == 64
+
+SECTION_DTYPE = np.dtype(
+    [
+        ("kind", "<u4"),
+        ("crc", "<u4"),
+        ("offset", "<u8"),
+        ("byte_size", "<u8"),
+        ("count", "<u8"),
+        ("stride", "<u8"),
+    ]
+)
+assert SECTION_DTYPE.itemsize == 40
+
+VERTEX_DTYPE = np.dtype(
+    {
+        "names": ["position", "normal", "uv0", "tangent", "uv1"],
+        "formats": [("<f4", 3), ("<f4", 3), ("<f4", 2), ("<f4", 4), ("<f4", 2)],
+        "offsets": [0, 12, 24, 32, 48],
+        "itemsize": 56,
+    }
+)
+"""The one vertex layout: tangent.w is the bitangent sign, bitangent = cross(normal, tangent.xyz) * w."""
+
+INDEX_DTYPE = np.dtype("<u4")
+
+
+class MeshFlags(enum.IntFlag):
+    DEGENERATE = 1 << 0
+    """The primitive has no vertex or no triangle left: it keeps its slot but has no BLAS geometry."""
+
+
+MESH_DTYPE = np.dtype(
+    [
+        ("first_vertex", "<u4"),
+        ("vertex_count", "<u4"),
+        ("first_index", "<u4"),
+        ("index_count", "<u4"),
+        ("group_id", "<u4"),  # glTF mesh index; also the BLAS group
+        ("primitive", "<u4"),  # primitive index within the glTF mesh
+        ("material_id", "<u4"),
+        ("flags", "<u4"),  # MeshFlags
+        ("aabb_min", "<f4", 3),
+        ("aabb_max", "<f4", 3),
+    ]
+)
+assert MESH_DTYPE.itemsize == 56
+
+INSTANCE_DTYPE = np.dtype(
+    [
+        ("transform", "<f4", (4, 4)),  # row-major, column vectors: transform[:3, 3] is translation
+        ("aabb_min", "<f4", 3),  # world space, rounded outward to float32
+        ("aabb_max", "<f4", 3),
+        ("mesh_id", "<u4"),
+        ("material_id", "<u4"),
+    ]
+)
+assert INSTANCE_DTYPE.itemsize == 96
+
+GROUP_DTYPE = np.dtype(
+    [
+        ("first_geometry", "<u4"),  # into the geometry table; equals the TLAS custom index
+        ("geometry_count", "<u4"),  # 0: the group gets no BLAS
+        ("triangle_count", "<u4"),
+    ]
+)
+
+
+class GeometryFlags(enum.IntFlag):
+    """VkGeometryFlagBitsKHR values, stored as they are passed to Vulkan."""
+
+    OPAQUE = 0x1
+    NO_DUPLICATE_ANY_HIT_INVOCATION = 0x2
+
+
+GEOMETRY_DTYPE = np.dtype(
+    [
+        ("mesh_id", "<u4"),
+        ("material_id", "<u4"),
+        ("flags", "<u4"),  # GeometryFlags
+    ]
+)
+
+
+class InstanceFlags(enum.IntFlag):
+    """VkGeometryInstanceFlagBitsKHR values."""
+
+    TRIANGLE_FACING_CULL_DISABLE = 0x1
+    TRIANGLE_FLIP_FACING = 0x2
+    FORCE_OPAQUE = 0x4
+    FORCE_NO_OPAQUE = 0x8
+
+
+TLAS_INSTANCE_DTYPE = np.dtype(
+    [
+        ("transform", "<f4", (3, 4)),  # VkTransformMatrixKHR, row-major 3x4
+        ("custom_index_mask", "<u4"),  # bits 0..23 instanceCustomIndex, 24..31 mask
+        ("sbt_offset_flags", "<u4"),  # bits 0..23 SBT record offset, 24..31 VkGeometryInstanceFlags
+        ("group_id", "<u8"),  # the runtime overwrites this with the group's BLAS device address
+    ]
+)
+"""Byte-identical to VkAccelerationStructureInstanceKHR (64 bytes), so the runtime patches one
+column and uploads the table as it is."""
+assert TLAS_INSTANCE_DTYPE.itemsize == 64
+
+CUSTOM_INDEX_BITS = 24
+MAX_CUSTOM_INDEX = (1 << CUSTOM_INDEX_BITS) - 1
+
+
+class AlphaMode(enum.IntEnum):
+    OPAQUE = 0
+    MASK = 1
+    BLEND = 2
+
+
+MATERIAL_NAME_BYTES = 64
+
+MATERIAL_DTYPE = np.dtype(
+    [
+        ("alpha_mode", "<u4"),  # AlphaMode
+        ("alpha_cutoff", "<f4"),
+        ("double_sided", "<u4"),  # 0 or 1
+        ("normal_texcoord", "<i4"),  # TEXCOORD set of the normal texture, -1 when it has none
+        ("name", f"S{MATERIAL_NAME_BYTES}"),  # UTF-8, truncated on a character boundary, NUL-padded
+    ]
+)
+assert MATERIAL_DTYPE.itemsize == 80
+
+SECTION_DTYPES: dict[SectionKind, np.dtype] = {
+    SectionKind.VERTICES: VERTEX_DTYPE,
+    SectionKind.INDICES: INDEX_DTYPE,
+    SectionKind.MESHES: MESH_DTYPE,
+    SectionKind.INSTANCES: INSTANCE_DTYPE,
+    SectionKind.GROUPS: GROUP_DTYPE,
+    SectionKind.GEOMETRIES: GEOMETRY_DTYPE,
+    SectionKind.TLAS_INSTANCES: TLAS_INSTANCE_DTYPE,
+    SectionKind.MATERIALS: MATERIAL_DTYPE,
+    SectionKind.METADATA: np.dtype("u1"),
+}
+"""Every section kind a version-1 file has, each exactly once, in this order."""
+
+# Vulkan vertex input, without importing Vulkan: VkFormat numbers from vulkan_core.h.
+VK_FORMAT_R32G32_SFLOAT = 103
+VK_FORMAT_R32G32B32_SFLOAT = 106
+VK_FORMAT_R32G32B32A32_SFLOAT = 109
+VK_VERTEX_INPUT_RATE_VERTEX = 0
+
+_VK_FORMAT_OF_COMPONENTS = {
+    2: VK_FORMAT_R32G32_SFLOAT,
+    3: VK_FORMAT_R32G32B32_SFLOAT,
+    4: VK_FORMAT_R32G32B32A32_SFLOAT,
+}
+
+
+def align_up(value: int, alignment: int = SECTION_ALIGNMENT) -> int:
+    return (value + alignment - 1) // alignment * alignment
+
+
+def vertex_attribute_formats() -> list[tuple[int, int, int]]:
+    """(location, VkFormat, offset) for each Vertex field, in location order 0..4."""
+    out = []
+    for location, name in enumerate(VERTEX_DTYPE.names):
+        base, offset = VERTEX_DTYPE.fields[name][:2]
+        out.append((location, _VK_FORMAT_OF_COMPONENTS[base.shape[0]], offset))
+    return out
