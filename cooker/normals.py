@@ -1,0 +1,140 @@
+"""Vertex normals for sources without NORMAL: flat (the glTF default) and angle-weighted smooth.
+
+Why: glTF 2.0 says a primitive without NORMAL MUST be shaded flat, so `flat_normals` is the
+default; `smooth_normals` is for users who prefer smooth shading and ask for it. Smooth normals
+are weighted by the corner angle (Thürmer & Wüthrich 1998) because that weight, unlike the plain
+or area-weighted average, does not change when a face is re-triangulated: a quad split into two
+triangles or five gives a vertex the same normal.
+
+Welding decision: `smooth_normals` sums over every vertex at the *bit-identical* position
+(after folding -0.0 into +0.0), not only over the vertex index. A source without NORMAL has no
+authored shading seams, so vertices that were split only because their UVs differ (a texture
+seam, or an xatlas chart seam added by the cooker) must not become shading seams. As a result
+the normals are the same whether they are computed before or after any attribute-driven vertex
+split, which makes the order of this stage and the uv1 unwrap irrelevant. Positions that are
+merely close (not identical) are not merged: that would be a tolerance weld, which is repair's
+job, not this stage's.
+
+Invariants:
+
+* Output is (V, 3) float32, unit length to float32 rounding, and never NaN or Inf.
+* Every vertex at one position gets the same normal (bitwise).
+* Degenerate triangles (zero area, including repeated indices) contribute nothing.
+* Fallbacks, in order: the angle-weighted sum; if it vanishes (an isolated vertex, only
+  degenerate incident faces, or opposite faces that cancel) the normal of the incident face with
+  the largest area; if there is none, +Z. A fallback never yields zero.
+* Positions must be finite: NaN or Inf raise ValueError, since no normal is defined there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_FALLBACK = np.array([0.0, 0.0, 1.0])
+
+
+def _validate(positions: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = np.asarray(positions)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"positions must be (V, 3), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("positions contain NaN or Inf: normals are undefined there")
+    t = np.asarray(indices).reshape(-1, 3).astype(np.int64, copy=False)
+    if t.size and (t.min() < 0 or t.max() >= p.shape[0]):
+        raise ValueError(f"indices out of range for {p.shape[0]} vertices")
+    return p, t
+
+
+def weld_by_position(positions: np.ndarray) -> tuple[np.ndarray, int]:
+    """Map each vertex to a canonical id shared by all vertices at the bit-identical position.
+
+    Returns (ids (V,) int64 in 0..U-1, U). Ids are assigned in order of first appearance so the
+    mapping is deterministic and independent of the sort used.
+    """
+    p = np.ascontiguousarray(np.asarray(positions, dtype=np.float32) + np.float32(0.0))
+    if p.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    rows = p.view(np.dtype((np.void, 12))).ravel()
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    # Renumber unique rows by first appearance (np.unique numbers them in byte order).
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[inverse.ravel()].astype(np.int64), int(order.size)
+
+
+def face_normals(positions: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-triangle (T, 3) float64 unit normals and (T,) doubled areas; zero-area rows are zero."""
+    p, t = _validate(positions, indices)
+    tri = p.astype(np.float64)[t]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(cross, axis=1)
+    safe = np.where(length > 0.0, length, 1.0)
+    n = np.where((length > 0.0)[:, None], cross / safe[:, None], 0.0)
+    return n, length
+
+
+def _corner_angles(tri: np.ndarray) -> np.ndarray:
+    """(T, 3) interior angle at each corner; atan2 keeps thin triangles accurate (acos does not)."""
+    angles = np.empty(tri.shape[:2])
+    for k in range(3):  # three corners, not a per-triangle loop
+        a = tri[:, (k + 1) % 3] - tri[:, k]
+        b = tri[:, (k + 2) % 3] - tri[:, k]
+        angles[:, k] = np.arctan2(
+            np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b)
+        )
+    return angles
+
+
+def smooth_normals(positions: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Angle-weighted vertex normals, summed over vertices sharing a position. (V, 3) float32."""
+    p, t = _validate(positions, indices)
+    v = p.shape[0]
+    if v == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    ids, u = weld_by_position(p)
+    out = np.tile(_FALLBACK, (u, 1))
+    if t.shape[0]:
+        fn, area2 = face_normals(p, t)
+        live = area2 > 0.0
+        angles = _corner_angles(p.astype(np.float64)[t[live]])
+        corner_ids = ids[t[live]].ravel()
+        weights = (angles[:, :, None] * fn[live][:, None, :]).reshape(-1, 3)
+        acc = np.stack(
+            [np.bincount(corner_ids, weights=weights[:, c], minlength=u) for c in range(3)], axis=1
+        )
+        # Fallback 1: the largest-area incident face, chosen deterministically by a sort.
+        live_ids = ids[t[live]]
+        corner_face = np.repeat(np.flatnonzero(live), 3)
+        corner_area = np.repeat(area2[live], 3)
+        order = np.lexsort((corner_face, -corner_area, live_ids.ravel()))
+        sorted_ids = live_ids.ravel()[order]
+        head = np.ones(sorted_ids.size, dtype=bool)
+        head[1:] = sorted_ids[1:] != sorted_ids[:-1]
+        best = np.tile(_FALLBACK, (u, 1))
+        best[sorted_ids[head]] = fn[corner_face[order][head]]
+
+        length = np.linalg.norm(acc, axis=1)
+        # A sum shorter than this is cancellation noise, not a direction.
+        ok = length > 1e-12
+        out = np.where(ok[:, None], acc / np.where(ok, length, 1.0)[:, None], best)
+    return out[ids].astype(np.float32)
+
+
+def flat_normals(
+    positions: np.ndarray, indices: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unshare every corner and give it its face normal: the glTF default for missing NORMAL.
+
+    Returns (vertex_map (3T,) uint32 new vertex -> source vertex, indices (T, 3) uint32 =
+    arange(3T), normals (3T, 3) float32). Degenerate triangles get +Z (they cover no pixel).
+    The caller gathers every other attribute through vertex_map; a later exact weld merges the
+    corners that ended up identical (coplanar neighbours), so no extra vertices survive.
+    """
+    p, t = _validate(positions, indices)
+    fn, area2 = face_normals(p, t)
+    fn[area2 <= 0.0] = _FALLBACK
+    vertex_map = t.ravel().astype(np.uint32)
+    new_indices = np.arange(vertex_map.size, dtype=np.uint32).reshape(-1, 3)
+    normals = np.repeat(fn, 3, axis=0).astype(np.float32)
+    return vertex_map, new_indices, normals
