@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from . import format
+from .culling import cull, draw_groups, extract_frustum
 from .scene import (
     Scene,
     SceneFormatError,
@@ -26,6 +27,9 @@ __all__ = [
     "VertexBinding",
     "attribute_descriptions",
     "binding_description",
+    "cull",
+    "draw_groups",
+    "extract_frustum",
     "format",
     "open",
 ]

@@ -122,6 +122,17 @@ class Scene:
         first, count = int(m["first_vertex"]), int(m["vertex_count"])
         return self.vertices[first:first + count]
 
+    def cull(self, view_proj: Any, *, depth: str = "zero_to_one") -> np.ndarray:
+        """Ascending uint32 indices of instances whose world AABB meets the view's frustum.
+
+        Reads the file's AABBs through strided views of the instance records (no copy); the
+        planes, the p-vertex test and its conservativeness are in `runtime.culling`.
+        """
+        from .culling import cull, extract_frustum
+
+        return cull(extract_frustum(view_proj, depth),  # type: ignore[arg-type]
+                    self.instances["aabb_min"], self.instances["aabb_max"])
+
     def close(self) -> None:
         """Release the mapping. Views handed out earlier must not be used afterwards."""
         for name in ("vertices", "indices", "meshes", "instances", "groups", "geometries",
