@@ -89,14 +89,14 @@ VERTEX_DTYPE = np.dtype(
         "itemsize": 56,
     }
 )
-"""The one vertex layout: tangent.w is the bitangent sign, bitangent = cross(normal, tangent.xyz) * w."""
+"""The one vertex layout; tangent.w is the bitangent sign: B = cross(normal, tangent.xyz) * w."""
 
 INDEX_DTYPE = np.dtype("<u4")
 
 
 class MeshFlags(enum.IntFlag):
     DEGENERATE = 1 << 0
-    """The primitive has no vertex or no triangle left: it keeps its slot but has no BLAS geometry."""
+    """No vertex or no triangle left: the mesh keeps its slot but has no BLAS geometry."""
 
 
 MESH_DTYPE = np.dtype(

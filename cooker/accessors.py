@@ -1,0 +1,191 @@
+"""Decode glTF accessors into numpy arrays, vectorized, with every bound checked first.
+
+Invariants:
+* No Python loop per element: a strided view is laid over the buffer bytes and copied once.
+* Before any view is made, the accessor's last byte is proven to lie inside its buffer view and
+  the view inside its buffer; counts are compared with `Limits.max_accessor_elements` before
+  anything is allocated (an accessor without a buffer view is zeros of `count` elements).
+* `normalized` integers become floats by the glTF rule (signed: max(c / (2^(b-1) - 1), -1),
+  unsigned: c / (2^b - 1)), computed in float64 and rounded once to float32.
+* Sparse substitution happens after the base decode, indices range-checked.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import Code
+from .gltf_io import Document
+
+COMPONENT_DTYPES: dict[int, np.dtype] = {
+    5120: np.dtype("i1"),
+    5121: np.dtype("u1"),
+    5122: np.dtype("<i2"),
+    5123: np.dtype("<u2"),
+    5125: np.dtype("<u4"),
+    5126: np.dtype("<f4"),
+}
+TYPE_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+INDEX_COMPONENT_TYPES = (5121, 5123, 5125)
+
+
+def _int_field(doc: Document, value: object, pointer: str, *, default: int | None = None,
+               minimum: int = 0) -> int:
+    if value is None and default is not None:
+        return default
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise doc.error(Code.SCHEMA, pointer, f"must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+class AccessorReader:
+    """Decodes accessors of one document, caching each (primitives often share accessors)."""
+
+    def __init__(self, doc: Document) -> None:
+        self.doc = doc
+        self._raw: dict[int, np.ndarray] = {}
+
+    def count(self, index: int, pointer: str) -> int:
+        acc = self._accessor(index, pointer)
+        return _int_field(self.doc, acc.count, f"/accessors/{index}/count", minimum=1)
+
+    def raw(self, index: int, pointer: str) -> np.ndarray:
+        """(count, components) array in the accessor's own component type (read-only)."""
+        if index not in self._raw:
+            arr = self._decode(index, pointer)
+            arr.flags.writeable = False
+            self._raw[index] = arr
+        return self._raw[index]
+
+    def floats(self, index: int, pointer: str) -> np.ndarray:
+        """(count, components) float32, normalized integers mapped by the glTF rule."""
+        acc = self._accessor(index, pointer)
+        raw = self.raw(index, pointer)
+        if raw.dtype == np.float32:
+            return raw
+        if acc.normalized:
+            bits = raw.dtype.itemsize * 8
+            if raw.dtype.kind == "i":
+                out = np.maximum(raw / float((1 << (bits - 1)) - 1), -1.0)
+            else:
+                out = raw / float((1 << bits) - 1)
+            return out.astype(np.float32)
+        return raw.astype(np.float32)
+
+    def indices(self, index: int, pointer: str) -> np.ndarray:
+        """Index accessor as a flat int64 array; must be SCALAR of an unsigned type."""
+        acc = self._accessor(index, pointer)
+        if acc.type != "SCALAR" or acc.componentType not in INDEX_COMPONENT_TYPES:
+            raise self.doc.error(Code.ACCESSOR, f"/accessors/{index}", "indices must be SCALAR "
+                                 "UNSIGNED_BYTE/SHORT/INT")
+        if acc.bufferView is None and acc.sparse is None:
+            pass  # all-zero indices: legal, every triangle degenerate
+        return self.raw(index, pointer)[:, 0].astype(np.int64)
+
+    def _accessor(self, index: object, pointer: str):  # noqa: ANN202 - pygltflib type
+        accessors = self.doc.gltf.accessors or []
+        if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(
+                accessors):
+            raise self.doc.error(Code.REFERENCE, pointer, f"accessor {index!r} does not exist "
+                                 f"({len(accessors)} accessors)")
+        return accessors[index]
+
+    def _decode(self, index: int, pointer: str) -> np.ndarray:
+        doc = self.doc
+        acc = self._accessor(index, pointer)
+        ptr = f"/accessors/{index}"
+        dtype = COMPONENT_DTYPES.get(acc.componentType)  # type: ignore[arg-type]
+        if dtype is None:
+            raise doc.error(Code.SCHEMA, f"{ptr}/componentType",
+                            f"unknown componentType {acc.componentType!r}")
+        ncomp = TYPE_COMPONENTS.get(acc.type)  # type: ignore[arg-type]
+        if ncomp is None:
+            raise doc.error(Code.SCHEMA, f"{ptr}/type", f"unknown type {acc.type!r}")
+        if acc.type.startswith("MAT") and dtype.itemsize < 4:
+            raise doc.error(Code.ACCESSOR, ptr, "byte/short matrices (column padding) are not "
+                            "geometry and are not supported")
+        count = _int_field(doc, acc.count, f"{ptr}/count", minimum=1)
+        if count > doc.limits.max_accessor_elements:
+            raise doc.error(Code.LIMIT, f"{ptr}/count", f"{count} elements, limit "
+                            f"{doc.limits.max_accessor_elements} (raise with --max-elements)")
+        if acc.bufferView is None:
+            out = np.zeros((count, ncomp), dtype=dtype)
+        else:
+            out = self._view_elements(acc, ptr, dtype, ncomp, count)
+        if acc.sparse is not None:
+            self._apply_sparse(acc, ptr, dtype, ncomp, count, out)
+        return out
+
+    def _buffer_view(self, view_index: object, ptr: str) -> tuple[memoryview, int | None]:
+        doc = self.doc
+        views = doc.gltf.bufferViews or []
+        if not isinstance(view_index, int) or isinstance(view_index, bool) or not (
+                0 <= view_index < len(views)):
+            raise doc.error(Code.REFERENCE, ptr, f"bufferView {view_index!r} does not exist")
+        view = views[view_index]
+        vptr = f"/bufferViews/{view_index}"
+        buffer_index = view.buffer
+        if not isinstance(buffer_index, int) or not 0 <= buffer_index < len(doc.buffers):
+            raise doc.error(Code.REFERENCE, f"{vptr}/buffer", f"buffer {buffer_index!r} does not "
+                            "exist")
+        offset = _int_field(doc, view.byteOffset, f"{vptr}/byteOffset", default=0)
+        length = _int_field(doc, view.byteLength, f"{vptr}/byteLength", minimum=1)
+        buf = doc.buffers[buffer_index]
+        if offset + length > len(buf):
+            raise doc.error(Code.BUFFER_BOUNDS, vptr, f"bytes {offset}..{offset + length} exceed "
+                            f"buffer {buffer_index} ({len(buf)} bytes)")
+        stride = view.byteStride
+        if stride is not None:
+            stride = _int_field(doc, stride, f"{vptr}/byteStride", minimum=1)
+        return buf[offset:offset + length], stride
+
+    def _view_elements(self, acc, ptr: str, dtype: np.dtype, ncomp: int,  # noqa: ANN001
+                       count: int) -> np.ndarray:
+        data, stride = self._buffer_view(acc.bufferView, f"{ptr}/bufferView")
+        offset = _int_field(self.doc, acc.byteOffset, f"{ptr}/byteOffset", default=0)
+        elem = dtype.itemsize * ncomp
+        stride = stride or elem
+        if stride < elem:
+            raise self.doc.error(Code.BUFFER_BOUNDS, ptr, f"byteStride {stride} is smaller than "
+                                 f"the {elem}-byte element")
+        end = offset + stride * (count - 1) + elem
+        if end > len(data):
+            raise self.doc.error(Code.BUFFER_BOUNDS, ptr, f"{count} elements at stride {stride} "
+                                 f"from byte {offset} need {end} bytes; the buffer view has "
+                                 f"{len(data)}")
+        view = np.ndarray((count, ncomp), dtype=dtype, buffer=data, offset=offset,
+                          strides=(stride, dtype.itemsize))
+        return np.array(view, dtype=dtype, copy=True)
+
+    def _apply_sparse(self, acc, ptr: str, dtype: np.dtype, ncomp: int,  # noqa: ANN001
+                      count: int, out: np.ndarray) -> None:
+        doc = self.doc
+        sp = acc.sparse
+        sptr = f"{ptr}/sparse"
+        n = _int_field(doc, sp.count, f"{sptr}/count", minimum=1)
+        if n > count:
+            raise doc.error(Code.SCHEMA, f"{sptr}/count", f"{n} sparse elements > count {count}")
+        if sp.indices is None or sp.values is None:
+            raise doc.error(Code.SCHEMA, sptr, "sparse needs indices and values")
+        itype = COMPONENT_DTYPES.get(sp.indices.componentType)  # type: ignore[arg-type]
+        if sp.indices.componentType not in INDEX_COMPONENT_TYPES or itype is None:
+            raise doc.error(Code.ACCESSOR, f"{sptr}/indices/componentType",
+                            "sparse indices must be UNSIGNED_BYTE/SHORT/INT")
+        idx = self._packed(sp.indices.bufferView, sp.indices.byteOffset, itype, 1, n,
+                           f"{sptr}/indices")[:, 0].astype(np.int64)
+        if np.any(idx >= count):
+            raise doc.error(Code.INDEX_RANGE, f"{sptr}/indices", f"sparse index {int(idx.max())} "
+                            f">= accessor count {count}")
+        vals = self._packed(sp.values.bufferView, sp.values.byteOffset, dtype, ncomp, n,
+                            f"{sptr}/values")
+        out[idx] = vals
+
+    def _packed(self, view_index: object, byte_offset: object, dtype: np.dtype, ncomp: int,
+                n: int, ptr: str) -> np.ndarray:
+        data, _ = self._buffer_view(view_index, f"{ptr}/bufferView")
+        offset = _int_field(self.doc, byte_offset, f"{ptr}/byteOffset", default=0)
+        nbytes = dtype.itemsize * ncomp * n
+        if offset + nbytes > len(data):
+            raise self.doc.error(Code.BUFFER_BOUNDS, ptr, f"{nbytes} bytes from {offset} exceed "
+                                 f"the {len(data)}-byte buffer view")
+        return np.frombuffer(data, dtype=dtype, count=ncomp * n, offset=offset).reshape(n, ncomp)

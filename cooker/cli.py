@@ -1,0 +1,150 @@
+"""`himalaya-cook`: cook glTF into `.hscene`, inspect cooked files.
+
+Exit codes (README.md): 0 ok, 1 invalid input, 2 usage error, 3 internal error.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import traceback
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from . import __version__
+from .errors import CookError
+from .gltf_io import Limits
+from .pipeline import CookOptions, cook
+from .vertices import VertexOptions
+
+EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="himalaya-cook")
+def cli() -> None:
+    """Cook glTF 2.0 assets into memory-mappable ray-tracing scene files (.hscene)."""
+
+
+@cli.command("cook")
+@click.argument("source", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Output .hscene path (written atomically).")
+@click.option("--order", type=click.Choice(["morton", "source"]), default="morton",
+              show_default=True, help="Triangle and TLAS instance order.")
+@click.option("--tangents", type=click.Choice(["auto", "always", "never"]), default="auto",
+              show_default=True, help="When to generate tangents (auto: where a normal map "
+              "needs them and the source has none).")
+@click.option("--tangent-method", type=click.Choice(["mikktspace", "fast"]),
+              default="mikktspace", show_default=True,
+              help="mikktspace: the reference algorithm; fast: per-vertex accumulation.")
+@click.option("--max-elements", type=click.IntRange(min=1), default=Limits.max_accessor_elements,
+              show_default=True, help="Largest accessor count accepted.")
+@click.option("-v", "--verbose", is_flag=True, help="Print per-stage times and statistics.")
+@click.option("-q", "--quiet", is_flag=True, help="Print nothing on success.")
+def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_method: str,
+             max_elements: int, verbose: bool, quiet: bool) -> None:
+    """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
+    options = CookOptions(order=order,  # type: ignore[arg-type]
+                          vertex=VertexOptions(tangents=tangents,  # type: ignore[arg-type]
+                                               tangent_method=tangent_method),  # type: ignore
+                          limits=Limits(max_accessor_elements=max_elements))
+    _, report = cook(source, output, options)
+    for w in report.warnings:
+        click.echo(f"warning: {source}: {w}", err=True)
+    if verbose:
+        total = sum(report.timings.values())
+        click.echo(f"{source} -> {output}: {report.file_bytes} bytes in {total * 1000:.1f} ms")
+        for stage, seconds in report.timings.items():
+            click.echo(f"  {stage:<10} {seconds * 1000:9.2f} ms")
+        for stage, values in report.stats.items():
+            click.echo(f"  [{stage}] " + ", ".join(f"{k}={v}" for k, v in values.items()))
+    elif not quiet:
+        click.echo(f"{output}: {report.file_bytes} bytes")
+
+
+@cli.command("inspect")
+@click.argument("scene", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def inspect_cmd(scene: Path, as_json: bool) -> None:
+    """Summarise a cooked SCENE file."""
+    summary = inspect_summary(scene)
+    if as_json:
+        click.echo(json.dumps(summary, sort_keys=True))
+        return
+    click.echo(f"{scene}  (format v{summary['format_version']}, {summary['file_bytes']} bytes,"
+               f" source {summary['source']})")
+    for key in ("vertices", "indices", "triangles", "meshes", "instances", "blas_groups",
+                "geometries", "tlas_instances", "tlas_duplicates_dropped", "materials",
+                "skipped_primitives", "dropped_degenerate_triangles", "flat_normal_primitives"):
+        click.echo(f"  {key:<30} {summary[key]}")
+    click.echo(f"  {'tangents':<30} {summary['tangents']}")
+
+
+def inspect_summary(path: Path) -> dict[str, Any]:
+    """The `inspect --json` object: counts read from the file's tables and metadata."""
+    import runtime
+
+    with runtime.open(path) as s:
+        stats = s.metadata.get("stats", {})
+        kinds: dict[str, int] = {}
+        for rec in s.metadata.get("primitives", []):
+            kinds[str(rec.get("tangents"))] = kinds.get(str(rec.get("tangents")), 0) + 1
+        return {
+            "format_version": s.version,
+            "file_bytes": s.file_size,
+            "source": s.metadata.get("source"),
+            "vertices": int(s.vertices.shape[0]),
+            "indices": int(s.indices.shape[0]),
+            "triangles": s.triangle_count,
+            "meshes": int(s.meshes.shape[0]),
+            "degenerate_meshes": int(np.count_nonzero(s.meshes["flags"] & 1)),
+            "instances": int(s.instances.shape[0]),
+            "blas_groups": int(np.count_nonzero(s.groups["geometry_count"])),
+            "geometries": int(s.geometries.shape[0]),
+            "tlas_instances": int(s.tlas_instances.shape[0]),
+            "tlas_duplicates_dropped": int(stats.get("compile", {}).get(
+                "tlas_duplicates_dropped", 0)),
+            "materials": int(s.materials.shape[0]),
+            "skipped_primitives": int(stats.get("ingest", {}).get("skipped_primitives", 0)),
+            "dropped_degenerate_triangles": int(stats.get("weld", {}).get(
+                "dropped_degenerate_triangles", 0)),
+            "flat_normal_primitives": int(stats.get("vertices", {}).get(
+                "flat_normal_primitives", 0)),
+            "tangents": kinds,
+            "order": s.metadata.get("options", {}).get("order"),
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: maps outcomes to the documented exit codes."""
+    try:
+        cli.main(args=argv, prog_name="himalaya-cook", standalone_mode=False)
+    except CookError as exc:
+        click.echo(f"error: {exc}", err=True)
+        return EXIT_INVALID
+    except click.exceptions.Exit as exc:
+        return int(exc.exit_code)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        return EXIT_INTERNAL
+    except click.ClickException as exc:
+        exc.show()
+        return EXIT_USAGE
+    except Exception as exc:  # a bug of ours, not the user's input
+        import runtime
+
+        if isinstance(exc, runtime.SceneFormatError):
+            click.echo(f"error: {exc}", err=True)
+            return EXIT_INVALID
+        traceback.print_exc()
+        click.echo(f"internal error: {type(exc).__name__}: {exc}", err=True)
+        return EXIT_INTERNAL
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

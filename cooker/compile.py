@@ -1,0 +1,183 @@
+"""Scene compile: from cooked meshes and placements to every table of the scene file.
+
+Why a stage: it is where the ray-tracing structure is decided, once, offline:
+* one mesh instance per (placement, triangle primitive), in traversal order, with its world AABB
+  from the 8 transformed corners of the mesh's local AABB (float64, rounded outward to float32);
+* one BLAS group per glTF mesh whose geometries are its non-degenerate primitives, in primitive
+  order; groups with no geometry get no BLAS;
+* geometry flags: OPAQUE for opaque materials, NO_DUPLICATE_ANY_HIT for MASK and BLEND;
+* one TLAS instance per unique (group, float32 world transform), compared bit-exactly, ordered
+  along a Morton curve of their world-box centres (or in traversal order); flags FLIP_FACING for a
+  negative determinant (Vulkan decides facing in object space, glTF flips winding for mirrored
+  nodes), FACING_CULL_DISABLE when every geometry of the group is double-sided.
+Vectorized over placements and instances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime import format as fmt
+
+from .order import morton_order
+from .scene_graph import Placements
+from .weld import unique_rows
+
+
+@dataclass
+class CompileStats:
+    instances: int = 0
+    blas_groups: int = 0
+    geometries: int = 0
+    tlas_instances: int = 0
+    tlas_duplicates_dropped: int = 0
+    mirrored_tlas_instances: int = 0
+    degenerate_meshes: int = 0
+
+
+@dataclass(frozen=True)
+class CompiledTables:
+    instances: np.ndarray
+    groups: np.ndarray
+    geometries: np.ndarray
+    tlas_instances: np.ndarray
+
+
+def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placements,
+                  materials: np.ndarray, *, morton: bool) -> tuple[CompiledTables, CompileStats]:
+    """`meshes` is the MESH_DTYPE table (one row per triangle primitive, grouped per glTF mesh);
+    `mesh_base[m]` is glTF mesh m's first row (len = glTF meshes + 1)."""
+    stats = CompileStats()
+    n_groups = mesh_base.shape[0] - 1
+    prim_counts = np.diff(mesh_base)
+    stats.degenerate_meshes = int(np.count_nonzero(meshes["flags"] & fmt.MeshFlags.DEGENERATE))
+
+    # Groups and the geometry table in BLAS build order.
+    live = (meshes["flags"] & fmt.MeshFlags.DEGENERATE) == 0
+    geom_mesh = np.nonzero(live)[0]
+    geometries = np.zeros(geom_mesh.shape[0], dtype=fmt.GEOMETRY_DTYPE)
+    geometries["mesh_id"] = geom_mesh
+    geometries["material_id"] = meshes["material_id"][geom_mesh]
+    opaque = materials["alpha_mode"][geometries["material_id"]] == fmt.AlphaMode.OPAQUE
+    geometries["flags"] = np.where(opaque, int(fmt.GeometryFlags.OPAQUE),
+                                   int(fmt.GeometryFlags.NO_DUPLICATE_ANY_HIT_INVOCATION))
+    group_of_geom = meshes["group_id"][geom_mesh].astype(np.int64)
+    groups = np.zeros(n_groups, dtype=fmt.GROUP_DTYPE)
+    groups["geometry_count"] = np.bincount(group_of_geom, minlength=n_groups)
+    groups["first_geometry"] = np.cumsum(groups["geometry_count"]) - groups["geometry_count"]
+    tri_per_geom = meshes["index_count"][geom_mesh].astype(np.int64) // 3
+    groups["triangle_count"] = np.bincount(group_of_geom, weights=tri_per_geom,
+                                           minlength=n_groups).astype(np.int64)
+    if geometries.shape[0] > fmt.MAX_CUSTOM_INDEX:
+        raise ValueError(f"{geometries.shape[0]} geometries exceed the 24-bit custom index")
+    stats.blas_groups = int(np.count_nonzero(groups["geometry_count"]))
+    stats.geometries = int(geometries.shape[0])
+
+    # Mesh instances: every placement times every primitive of its mesh.
+    world32 = placements.world.astype(np.float32)
+    per_place = prim_counts[placements.mesh]
+    place_of_inst = np.repeat(np.arange(placements.mesh.shape[0]), per_place)
+    first_row = np.repeat(mesh_base[placements.mesh], per_place)
+    within = np.arange(place_of_inst.shape[0]) - np.repeat(np.cumsum(per_place) - per_place,
+                                                           per_place)
+    mesh_id = (first_row + within).astype(np.int64)
+    instances = np.zeros(mesh_id.shape[0], dtype=fmt.INSTANCE_DTYPE)
+    instances["transform"] = world32[place_of_inst]
+    instances["mesh_id"] = mesh_id
+    instances["material_id"] = meshes["material_id"][mesh_id]
+    lo, hi = world_aabbs(meshes["aabb_min"][mesh_id], meshes["aabb_max"][mesh_id],
+                         world32[place_of_inst])
+    instances["aabb_min"], instances["aabb_max"] = lo, hi
+    stats.instances = int(instances.shape[0])
+
+    tlas = _tlas_instances(placements, world32, groups, meshes, mesh_base, materials, morton,
+                           stats)
+    return CompiledTables(instances, groups, geometries, tlas), stats
+
+
+def world_aabbs(local_min: np.ndarray, local_max: np.ndarray, transforms: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """World boxes of local boxes under (N,4,4) transforms: 8 corners, float64, outward to f32."""
+    lo = local_min.astype(np.float64)
+    hi = local_max.astype(np.float64)
+    m = transforms.astype(np.float64)
+    # |M| trick (Arvo): centre transforms exactly, extent through |R|; same box as 8 corners.
+    centre = (lo + hi) * 0.5
+    half = (hi - lo) * 0.5
+    wc = np.einsum("nij,nj->ni", m[:, :3, :3], centre) + m[:, :3, 3]
+    we = np.einsum("nij,nj->ni", np.abs(m[:, :3, :3]), half)
+    exact_lo, exact_hi = wc - we, wc + we
+    out_lo = exact_lo.astype(np.float32)
+    out_hi = exact_hi.astype(np.float32)
+    # float32 rounding may land inside the exact box: step outward where it did.
+    out_lo = np.where(out_lo > exact_lo, np.nextafter(out_lo, np.float32(-np.inf)), out_lo)
+    out_hi = np.where(out_hi < exact_hi, np.nextafter(out_hi, np.float32(np.inf)), out_hi)
+    return out_lo, out_hi
+
+
+def _tlas_instances(placements: Placements, world32: np.ndarray, groups: np.ndarray,
+                    meshes: np.ndarray, mesh_base: np.ndarray, materials: np.ndarray,
+                    morton: bool, stats: CompileStats) -> np.ndarray:
+    group = placements.mesh
+    has_blas = groups["geometry_count"][group] > 0
+    cand = np.nonzero(has_blas)[0]
+    if cand.size == 0:
+        return np.zeros(0, dtype=fmt.TLAS_INSTANCE_DTYPE)
+    key = np.zeros(cand.shape[0], dtype=[("group", "<u8"), ("m", "<f4", (3, 4))])
+    key["group"] = group[cand]
+    key["m"] = world32[cand, :3, :]
+    first, _ = unique_rows(key)
+    keep = cand[np.sort(first)]  # first occurrence of each (group, transform), traversal order
+    stats.tlas_duplicates_dropped = int(cand.shape[0] - keep.shape[0])
+
+    g = group[keep]
+    m = world32[keep]
+    if morton and keep.shape[0] > 1:
+        glo, ghi = _group_local_boxes(meshes, mesh_base)
+        wlo, whi = world_aabbs(glo[g], ghi[g], m)
+        order = morton_order((wlo.astype(np.float64) + whi) * 0.5)
+        g, m = g[order], m[order]
+
+    # Facing: det < 0 mirrors; all-double-sided groups disable facing culling.
+    det = np.linalg.det(m[:, :3, :3].astype(np.float64))
+    flags = np.where(det < 0, int(fmt.InstanceFlags.TRIANGLE_FLIP_FACING), 0)
+    ds = _group_all_double_sided(meshes, mesh_base, materials)
+    flags = flags | np.where(ds[g], int(fmt.InstanceFlags.TRIANGLE_FACING_CULL_DISABLE), 0)
+    stats.mirrored_tlas_instances = int(np.count_nonzero(det < 0))
+
+    tlas = np.zeros(g.shape[0], dtype=fmt.TLAS_INSTANCE_DTYPE)
+    tlas["transform"] = m[:, :3, :]
+    custom = groups["first_geometry"][g].astype(np.uint32)
+    tlas["custom_index_mask"] = custom | np.uint32(0xFF << 24)
+    tlas["sbt_offset_flags"] = (flags.astype(np.uint32) << np.uint32(24))
+    tlas["group_id"] = g
+    stats.tlas_instances = int(tlas.shape[0])
+    return tlas
+
+
+def _group_local_boxes(meshes: np.ndarray, mesh_base: np.ndarray) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+    """Union of each group's live mesh boxes (zeros for groups without geometry)."""
+    n = mesh_base.shape[0] - 1
+    live = (meshes["flags"] & fmt.MeshFlags.DEGENERATE) == 0
+    gid = meshes["group_id"].astype(np.int64)
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, gid[live], meshes["aabb_min"][live].astype(np.float64))
+    np.maximum.at(hi, gid[live], meshes["aabb_max"][live].astype(np.float64))
+    empty = ~np.isfinite(lo[:, 0])
+    lo[empty] = 0.0
+    hi[empty] = 0.0
+    return lo, hi
+
+
+def _group_all_double_sided(meshes: np.ndarray, mesh_base: np.ndarray,
+                            materials: np.ndarray) -> np.ndarray:
+    n = mesh_base.shape[0] - 1
+    live = (meshes["flags"] & fmt.MeshFlags.DEGENERATE) == 0
+    single = materials["double_sided"][meshes["material_id"]] == 0
+    gid = meshes["group_id"].astype(np.int64)
+    any_single = np.bincount(gid[live & single], minlength=n) > 0
+    return ~any_single

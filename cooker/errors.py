@@ -1,0 +1,46 @@
+"""Coded errors for bad input: every refusal names the file, the glTF object and the reason.
+
+Codes are stable strings (documented in README.md): build pipelines match on them, so a code is
+never renamed once released. The CLI maps `CookError` to exit code 1 (invalid input).
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class Code(str, enum.Enum):
+    """Stable error codes of the cooker."""
+
+    IO_ERROR = "E_IO"  # a file could not be read
+    JSON_INVALID = "E_JSON"  # not UTF-8 JSON, or not a glTF object
+    GLB_INVALID = "E_GLB"  # bad GLB header or chunk layout
+    ASSET_VERSION = "E_VERSION"  # asset.version is not 2.x
+    SCHEMA = "E_SCHEMA"  # a property has the wrong type or an impossible value
+    REFERENCE = "E_REFERENCE"  # an index names an object that does not exist
+    URI_ESCAPE = "E_URI_ESCAPE"  # a URI leaves the asset's folder (absolute, '..', symlink)
+    URI_UNSUPPORTED = "E_URI"  # a URI scheme or data URI the cooker cannot read
+    BUFFER_BOUNDS = "E_BUFFER_BOUNDS"  # a buffer view or accessor reaches past its storage
+    ACCESSOR = "E_ACCESSOR"  # accessor type/componentType not allowed for its use
+    COUNT_MISMATCH = "E_COUNT_MISMATCH"  # attribute counts disagree with POSITION's
+    INDEX_RANGE = "E_INDEX_RANGE"  # an index is >= the vertex count
+    PRIMITIVE_RESTART = "E_PRIMITIVE_RESTART"  # an index equals the component type's maximum
+    NON_FINITE = "E_NON_FINITE"  # NaN or Inf in positions, normals, UVs, tangents or transforms
+    NODE_GRAPH = "E_NODE_GRAPH"  # node cycle, or a node with several parents
+    UNSUPPORTED_EXTENSION = "E_UNSUPPORTED_EXTENSION"  # extensionsRequired names one we lack
+    LIMIT = "E_LIMIT"  # a declared size exceeds the configured limit
+
+
+class CookError(Exception):
+    """Invalid input: the cook stops and writes nothing."""
+
+    def __init__(self, code: Code, file: str, pointer: str, reason: str) -> None:
+        self.code = code
+        self.file = file
+        self.pointer = pointer
+        self.reason = reason
+        super().__init__(f"{file}: {code.value} at {pointer or '/'}: {reason}")
+
+    def to_dict(self) -> dict[str, str]:
+        return {"code": self.code.value, "file": self.file, "pointer": self.pointer or "/",
+                "reason": self.reason}

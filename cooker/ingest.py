@@ -1,0 +1,149 @@
+"""Read every mesh primitive's attributes and indices, checked, as plain arrays.
+
+Why a stage: it turns the glTF's accessor indirections into one record per primitive that the
+later stages can trust. Everything a GPU could trip on is refused here with a coded error naming
+the primitive: counts that disagree with POSITION's, indices out of range or equal to the
+primitive-restart value, NaN/Inf in any attribute the cooker stores, unknown modes and
+materials. Point and line primitives are read and checked too (a restart value there is still
+invalid glTF) but carry no triangles and are counted as skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .accessors import AccessorReader
+from .errors import Code
+from .gltf_io import Document
+from .triangulate import TRIANGLE_MODES, TRIANGLES, triangle_list
+
+ATTRIBUTE_WIDTHS = {"POSITION": 3, "NORMAL": 3, "TANGENT": 4, "TEXCOORD_0": 2, "TEXCOORD_1": 2}
+
+
+@dataclass
+class SourcePrimitive:
+    """One glTF primitive as arrays; triangles is None for point and line modes."""
+
+    mesh: int
+    primitive: int
+    mode: int
+    material: int | None
+    positions: np.ndarray  # (V, 3) float32
+    normals: np.ndarray | None  # (V, 3) float32
+    tangents: np.ndarray | None  # (V, 4) float32
+    uv0: np.ndarray | None  # (V, 2) float32
+    uv1: np.ndarray | None  # (V, 2) float32
+    triangles: np.ndarray | None  # (T, 3) int64 into the V vertices
+
+    @property
+    def pointer(self) -> str:
+        return f"/meshes/{self.mesh}/primitives/{self.primitive}"
+
+    @property
+    def is_triangles(self) -> bool:
+        return self.triangles is not None
+
+
+@dataclass
+class IngestStats:
+    primitives: int = 0
+    triangle_primitives: int = 0
+    skipped_primitives: int = 0  # points and lines (and primitives without POSITION)
+    skipped_point_primitives: int = 0
+    skipped_line_primitives: int = 0
+    skipped_no_position_primitives: int = 0
+    source_triangles: int = 0
+    incomplete_triangle_indices: int = 0  # trailing indices of a TRIANGLES list not a multiple of 3
+    ignored_attributes: dict[str, int] = field(default_factory=dict)
+
+
+def ingest(doc: Document, reader: AccessorReader) -> tuple[list[list[SourcePrimitive]],
+                                                            IngestStats]:
+    """All primitives of all meshes, grouped per glTF mesh, in source order."""
+    stats = IngestStats()
+    n_materials = len(doc.gltf.materials or [])
+    meshes: list[list[SourcePrimitive]] = []
+    for m, mesh in enumerate(doc.gltf.meshes or []):
+        prims: list[SourcePrimitive] = []
+        for p, prim in enumerate(mesh.primitives or []):
+            stats.primitives += 1
+            src = _read_primitive(doc, reader, m, p, prim, n_materials, stats)
+            if src is None:
+                stats.skipped_primitives += 1
+                stats.skipped_no_position_primitives += 1
+                continue
+            prims.append(src)
+            if src.triangles is None:
+                stats.skipped_primitives += 1
+                if src.mode == 0:
+                    stats.skipped_point_primitives += 1
+                else:
+                    stats.skipped_line_primitives += 1
+            else:
+                stats.triangle_primitives += 1
+                stats.source_triangles += int(src.triangles.shape[0])
+        meshes.append(prims)
+    return meshes, stats
+
+
+def _read_primitive(doc: Document, reader: AccessorReader, m: int, p: int, prim: object,
+                    n_materials: int, stats: IngestStats) -> SourcePrimitive | None:
+    ptr = f"/meshes/{m}/primitives/{p}"
+    mode = 4 if prim.mode is None else prim.mode
+    if not isinstance(mode, int) or isinstance(mode, bool) or not 0 <= mode <= 6:
+        raise doc.error(Code.SCHEMA, f"{ptr}/mode", f"unknown primitive mode {mode!r}")
+    material = prim.material
+    if material is not None and (not isinstance(material, int) or isinstance(material, bool)
+                                 or not 0 <= material < n_materials):
+        raise doc.error(Code.REFERENCE, f"{ptr}/material", f"material {material!r} does not "
+                        "exist")
+    raw_attrs = prim.attributes if isinstance(prim.attributes, dict) else vars(prim.attributes)
+    attrs = {k: v for k, v in raw_attrs.items() if v is not None}
+    if "POSITION" not in attrs:
+        return None
+    vcount = reader.count(attrs["POSITION"], f"{ptr}/attributes/POSITION")
+    for name, acc in sorted(attrs.items()):
+        apt = f"{ptr}/attributes/{name}"
+        if reader.count(acc, apt) != vcount:
+            raise doc.error(Code.COUNT_MISMATCH, apt, f"{reader.count(acc, apt)} elements, "
+                            f"POSITION has {vcount}")
+        if name not in ATTRIBUTE_WIDTHS:
+            stats.ignored_attributes[name] = stats.ignored_attributes.get(name, 0) + 1
+
+    def read(name: str) -> np.ndarray | None:
+        if name not in attrs:
+            return None
+        apt = f"{ptr}/attributes/{name}"
+        arr = reader.floats(attrs[name], apt)
+        if arr.shape[1] != ATTRIBUTE_WIDTHS[name]:
+            raise doc.error(Code.ACCESSOR, apt, f"{name} must have {ATTRIBUTE_WIDTHS[name]} "
+                            f"components, has {arr.shape[1]}")
+        if not np.all(np.isfinite(arr)):
+            bad = int(np.nonzero(~np.isfinite(arr).all(axis=1))[0][0])
+            raise doc.error(Code.NON_FINITE, apt, f"element {bad} is NaN or Inf")
+        return arr
+
+    positions = read("POSITION")
+    assert positions is not None
+    if prim.indices is not None:
+        iptr = f"{ptr}/indices"
+        idx = reader.indices(prim.indices, iptr)
+        comp = doc.gltf.accessors[prim.indices].componentType
+        restart = {5121: 0xFF, 5123: 0xFFFF, 5125: 0xFFFFFFFF}[comp]
+        if idx.size and int(idx.max()) == restart:
+            raise doc.error(Code.PRIMITIVE_RESTART, iptr, f"index value {restart} is the "
+                            "primitive-restart value, which glTF forbids")
+        if idx.size and int(idx.max()) >= vcount:
+            first = int(np.argmax(idx >= vcount))
+            raise doc.error(Code.INDEX_RANGE, iptr, f"index {int(idx[first])} at position "
+                            f"{first} >= vertex count {vcount}")
+    else:
+        idx = np.arange(vcount, dtype=np.int64)
+    triangles = triangle_list(mode, idx) if mode in TRIANGLE_MODES else None
+    if mode == TRIANGLES:
+        stats.incomplete_triangle_indices += int(idx.shape[0] % 3)
+    return SourcePrimitive(mesh=m, primitive=p, mode=mode, material=material,
+                           positions=positions, normals=read("NORMAL"), tangents=read("TANGENT"),
+                           uv0=read("TEXCOORD_0"), uv1=read("TEXCOORD_1"), triangles=triangles)

@@ -1,0 +1,61 @@
+"""Spatial order along a Morton (Z-order) curve, for triangles and for TLAS instances.
+
+Why: lavapipe's BVH builder follows input order with no spatial sort of its own; tracing a
+shuffled 1M-triangle mesh was measured ~1000x slower than the same mesh in spatial order, and a
+shuffled 100k-instance TLAS ~700x slower. Sorting by the Morton code of each element's centre
+makes neighbours in memory neighbours in space for every builder.
+
+Invariants: 10 bits per axis (30-bit codes) over the set's own bounding box; ties keep input order
+(stable sort), so the permutation depends only on the input; a flat or empty box is handled (an
+axis of zero extent maps to code 0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+BITS = 10
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Insert two zero bits between each of the low 10 bits of v (uint64)."""
+    v = v.astype(np.uint64) & np.uint64(0x3FF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x030000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x0300F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x030C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x09249249)
+    return v
+
+
+def morton_codes(points: np.ndarray) -> np.ndarray:
+    """(N, 3) points -> (N,) uint64 30-bit Morton codes relative to the points' bounds."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] == 0:
+        return np.zeros(0, dtype=np.uint64)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    extent = hi - lo
+    scale = np.where(extent > 0, ((1 << BITS) - 1) / np.where(extent > 0, extent, 1.0), 0.0)
+    q = np.clip(np.floor((p - lo) * scale), 0, (1 << BITS) - 1).astype(np.uint64)
+    return (_spread_bits(q[:, 0]) << np.uint64(2)) | (_spread_bits(q[:, 1]) << np.uint64(1)) \
+        | _spread_bits(q[:, 2])
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """Stable permutation that sorts `points` along the Morton curve.
+
+    The sort key is (code << 34) | input position, unique per element, so numpy's fast
+    unstable sort gives exactly the stable order (a stable sort is ~4x slower here).
+    """
+    n = np.asarray(points).reshape(-1, 3).shape[0]
+    if n >= 1 << 34:
+        return np.argsort(morton_codes(points), kind="stable")
+    key = (morton_codes(points) << np.uint64(34)) | np.arange(n, dtype=np.uint64)
+    return np.argsort(key)
+
+
+def triangle_order(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Permutation of triangles by the Morton code of their centroids."""
+    if triangles.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    centroids = positions.astype(np.float64)[triangles].mean(axis=1)
+    return morton_order(centroids)

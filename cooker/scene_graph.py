@@ -1,0 +1,188 @@
+"""Walk the default scene and produce one world matrix per placed mesh copy.
+
+Invariants:
+* The default scene is `scene`, else scene 0; a file without scenes places nothing.
+* Depth-first pre-order over each root in order, children in order; iterative (an explicit stack,
+  no recursion limit). A node reached twice (a cycle, or a child with two parents) is an error.
+* world = parent @ local, local = `matrix` (column-major in the JSON) or T @ R @ S, in float64.
+* EXT_mesh_gpu_instancing: each copy k of a node is world @ (T_k @ R_k @ S_k), copies in
+  accessor order, directly after the node in traversal order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .accessors import AccessorReader
+from .errors import Code
+from .gltf_io import Document
+
+INSTANCING = "EXT_mesh_gpu_instancing"
+
+
+@dataclass(frozen=True)
+class Placements:
+    """Every placed mesh copy, in traversal order."""
+
+    node: np.ndarray  # (K,) int64 glTF node index
+    mesh: np.ndarray  # (K,) int64 glTF mesh index
+    world: np.ndarray  # (K, 4, 4) float64, column-vector convention
+    scene: int | None  # the scene that was walked, None if the file has none
+
+
+@dataclass(frozen=True)
+class TraversalStats:
+    nodes_visited: int
+    instanced_copies: int
+    scene: int | None
+
+
+def quat_to_matrices(q: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions (x, y, z, w) -> (N, 3, 3) rotation matrices, float64."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    r = np.empty((q.shape[0], 3, 3))
+    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    r[:, 0, 1] = 2 * (x * y - z * w)
+    r[:, 0, 2] = 2 * (x * z + y * w)
+    r[:, 1, 0] = 2 * (x * y + z * w)
+    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    r[:, 1, 2] = 2 * (y * z - x * w)
+    r[:, 2, 0] = 2 * (x * z - y * w)
+    r[:, 2, 1] = 2 * (y * z + x * w)
+    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def trs_matrices(t: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(N,3) translations, (N,4) quaternions, (N,3) scales -> (N,4,4) T @ R @ S."""
+    n = t.shape[0]
+    m = np.zeros((n, 4, 4))
+    m[:, :3, :3] = quat_to_matrices(r) * np.asarray(s, dtype=np.float64)[:, None, :]
+    m[:, :3, 3] = t
+    m[:, 3, 3] = 1.0
+    return m
+
+
+def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, TraversalStats]:
+    """Why: instances, TLAS entries and world AABBs all derive from these placements."""
+    g = doc.gltf
+    nodes = g.nodes or []
+    if len(nodes) > doc.limits.max_nodes:
+        raise doc.error(Code.LIMIT, "/nodes", f"{len(nodes)} nodes, limit {doc.limits.max_nodes}")
+    scenes = g.scenes or []
+    scene = g.scene if g.scene is not None else (0 if scenes else None)
+    empty = Placements(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)), None)
+    if scene is None:
+        return empty, TraversalStats(0, 0, None)
+    if not isinstance(scene, int) or not 0 <= scene < len(scenes):
+        raise doc.error(Code.REFERENCE, "/scene", f"scene {scene!r} does not exist")
+    roots = scenes[scene].nodes or []
+    n_meshes = len(g.meshes or [])
+
+    locals_ = _local_matrices(doc)
+    visited = np.zeros(len(nodes), dtype=bool)
+    out_node: list[int] = []
+    out_world: list[np.ndarray] = []
+    copies = 0
+    stack: list[tuple[int, np.ndarray, str]] = []
+    for i, root in reversed(list(enumerate(roots))):
+        stack.append((root, np.eye(4), f"/scenes/{scene}/nodes/{i}"))
+    while stack:
+        index, parent, ptr = stack.pop()
+        if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(nodes):
+            raise doc.error(Code.REFERENCE, ptr, f"node {index!r} does not exist")
+        if visited[index]:
+            raise doc.error(Code.NODE_GRAPH, f"/nodes/{index}", "node reached twice: a cycle or "
+                            "a node with more than one parent")
+        visited[index] = True
+        node = nodes[index]
+        world = parent @ locals_[index]
+        if node.mesh is not None:
+            if not isinstance(node.mesh, int) or not 0 <= node.mesh < n_meshes:
+                raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
+                                f"mesh {node.mesh!r} does not exist")
+            inst = (node.extensions or {}).get(INSTANCING)
+            if inst is not None:
+                mats = world @ _instancing_matrices(doc, reader, index, inst)
+                copies += mats.shape[0]
+                out_node.extend([index] * mats.shape[0])
+                out_world.extend(mats)
+            else:
+                out_node.append(index)
+                out_world.append(world)
+        children = node.children or []
+        if not isinstance(children, list):
+            raise doc.error(Code.SCHEMA, f"/nodes/{index}/children", "must be an array")
+        for c in range(len(children) - 1, -1, -1):
+            stack.append((children[c], world, f"/nodes/{index}/children/{c}"))
+
+    node_arr = np.asarray(out_node, dtype=np.int64)
+    mesh_arr = np.asarray([nodes[i].mesh for i in out_node], dtype=np.int64)
+    world_arr = np.asarray(out_world, dtype=np.float64).reshape(-1, 4, 4)
+    if not np.all(np.isfinite(world_arr)):
+        bad = int(node_arr[np.nonzero(~np.isfinite(world_arr).all(axis=(1, 2)))[0][0]])
+        raise doc.error(Code.NON_FINITE, f"/nodes/{bad}", "world transform is not finite")
+    return (Placements(node_arr, mesh_arr, world_arr, scene),
+            TraversalStats(int(visited.sum()), copies, scene))
+
+
+def _local_matrices(doc: Document) -> np.ndarray:
+    nodes = doc.gltf.nodes or []
+    out = np.tile(np.eye(4), (len(nodes), 1, 1))
+    for i, node in enumerate(nodes):  # per node, not per vertex: node counts are small
+        ptr = f"/nodes/{i}"
+        if node.matrix is not None:
+            m = _floats(doc, node.matrix, 16, f"{ptr}/matrix")
+            out[i] = m.reshape(4, 4).T  # JSON is column-major
+        else:
+            t = _floats(doc, node.translation, 3, f"{ptr}/translation", (0.0, 0.0, 0.0))
+            r = _floats(doc, node.rotation, 4, f"{ptr}/rotation", (0.0, 0.0, 0.0, 1.0))
+            s = _floats(doc, node.scale, 3, f"{ptr}/scale", (1.0, 1.0, 1.0))
+            out[i] = trs_matrices(t[None], r[None], s[None])[0]
+    return out
+
+
+def _floats(doc: Document, value: object, n: int, ptr: str,
+            default: tuple[float, ...] | None = None) -> np.ndarray:
+    if value is None:
+        if default is None:
+            raise doc.error(Code.SCHEMA, ptr, "missing")
+        return np.asarray(default, dtype=np.float64)
+    if not isinstance(value, list | tuple) or len(value) != n or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        raise doc.error(Code.SCHEMA, ptr, f"must be an array of {n} numbers")
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise doc.error(Code.NON_FINITE, ptr, "contains NaN or Inf")
+    return arr
+
+
+def _instancing_matrices(doc: Document, reader: AccessorReader, node: int,
+                         ext: object) -> np.ndarray:
+    ptr = f"/nodes/{node}/extensions/{INSTANCING}"
+    attrs = ext.get("attributes") if isinstance(ext, dict) else None
+    if not isinstance(attrs, dict) or not attrs:
+        raise doc.error(Code.SCHEMA, ptr, "needs a non-empty attributes object")
+    arrays: dict[str, np.ndarray] = {}
+    for name, width in (("TRANSLATION", 3), ("ROTATION", 4), ("SCALE", 3)):
+        if name in attrs:
+            arr = reader.floats(attrs[name], f"{ptr}/attributes/{name}").astype(np.float64)
+            if arr.shape[1] != width:
+                raise doc.error(Code.ACCESSOR, f"{ptr}/attributes/{name}",
+                                f"must have {width} components")
+            if not np.all(np.isfinite(arr)):
+                raise doc.error(Code.NON_FINITE, f"{ptr}/attributes/{name}", "NaN or Inf")
+            arrays[name] = arr
+    if not arrays:
+        raise doc.error(Code.SCHEMA, ptr, "no TRANSLATION, ROTATION or SCALE attribute")
+    counts = {a.shape[0] for a in arrays.values()}
+    if len(counts) != 1:
+        raise doc.error(Code.COUNT_MISMATCH, ptr, "instancing attributes have different counts")
+    n = counts.pop()
+    t = arrays.get("TRANSLATION", np.zeros((n, 3)))
+    r = arrays.get("ROTATION", np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
+    s = arrays.get("SCALE", np.ones((n, 3)))
+    return trs_matrices(t, r, s)

@@ -1,0 +1,164 @@
+"""Build the packed 56-byte vertices of one triangle primitive.
+
+Why a stage: it is where the glTF vertex defaults are applied, so that every vertex in the file is
+complete and finite whatever the source left out:
+* missing NORMAL -> flat normals per the glTF spec: the primitive is unwelded to corners, each
+  corner takes its face's normal, and a provided TANGENT is ignored (the spec says so);
+* non-unit normals are normalised (counted); a zero-length normal becomes +Z (counted);
+* missing TEXCOORD_0/1 -> (0, 0);
+* tangents: MikkTSpace (or the fast method) where the options ask for it, else the source TANGENT
+  (xyz normalised, w snapped to +-1), else the orthonormal fallback of `cooker.basis`.
+The output is unwelded or partly welded; `cooker.weld` merges bitwise-identical vertices next.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from runtime import format as fmt
+
+from .basis import orthonormal_tangents
+from .ingest import SourcePrimitive
+
+TangentMode = Literal["auto", "always", "never"]
+TangentMethod = Literal["mikktspace", "fast"]
+
+_UNIT_TOLERANCE = 1e-5
+
+
+@dataclass(frozen=True)
+class VertexOptions:
+    tangents: TangentMode = "auto"
+    """auto: generate where a normal map needs them and the source has none; always: for every
+    primitive with the normal map's UV set; never: source tangents or the fallback only."""
+    tangent_method: TangentMethod = "mikktspace"
+    """mikktspace: the reference algorithm (what bakers use); fast: per-vertex accumulation."""
+
+
+@dataclass(frozen=True)
+class MaterialInfo:
+    """What the vertex stage needs to know of a primitive's material."""
+
+    has_normal_texture: bool = False
+    normal_texcoord: int = 0
+
+
+@dataclass
+class VertexStats:
+    flat_normal_primitives: int = 0
+    normalized_normals: int = 0
+    zero_normals_replaced: int = 0
+    generated_tangent_primitives: int = 0
+    source_tangent_primitives: int = 0
+    fallback_tangent_primitives: int = 0
+    tangent_fallback_corners: int = 0
+    records: list[dict[str, object]] = field(default_factory=list)
+
+
+def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: VertexOptions,
+                   stats: VertexStats) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (N,) VERTEX_DTYPE, triangles (T, 3) int64 into them) for one primitive."""
+    assert src.triangles is not None
+    tri = src.triangles
+    positions, normals, tangents = src.positions, src.normals, src.tangents
+    uv0, uv1 = src.uv0, src.uv1
+    flat = normals is None
+    record: dict[str, object] = {"mesh": src.mesh, "primitive": src.primitive,
+                                 "normals": "flat" if flat else "source"}
+
+    uv_set = material.normal_texcoord if material.normal_texcoord in (0, 1) else 0
+    tangent_uv = (uv0, uv1)[uv_set]
+    wants = {
+        "auto": material.has_normal_texture and (tangents is None or flat),
+        "always": True,
+        "never": False,
+    }[options.tangents]
+    generate = wants and tangent_uv is not None and tri.shape[0] > 0
+
+    if flat or generate:
+        # Unweld to corners: flat normals and MikkTSpace both work per corner.
+        corners = tri.reshape(-1)
+        positions = positions[corners]
+        uv0 = None if uv0 is None else uv0[corners]
+        uv1 = None if uv1 is None else uv1[corners]
+        tangent_uv = None if tangent_uv is None else tangent_uv[corners]
+        if flat:
+            normals = _flat_normals(positions, stats)
+            tangents = None  # glTF: a provided TANGENT is ignored when normals are generated
+            stats.flat_normal_primitives += 1
+        else:
+            normals = normals[corners]
+            tangents = None if tangents is None else tangents[corners]
+        tri = np.arange(corners.shape[0], dtype=np.int64).reshape(-1, 3)
+    normals = _unit_normals(normals, stats)
+
+    if generate:
+        from .tangents import corner_tangents_with_stats
+
+        out_tangents, tstats = corner_tangents_with_stats(positions, normals, tangent_uv,
+                                                          method=options.tangent_method)
+        stats.generated_tangent_primitives += 1
+        stats.tangent_fallback_corners += int(tstats.fallback_corners)
+        record.update(tangents=options.tangent_method, uv_set=uv_set,
+                      fallback_corners=int(tstats.fallback_corners))
+    elif tangents is not None:
+        out_tangents = _source_tangents(tangents, normals)
+        stats.source_tangent_primitives += 1
+        record["tangents"] = "source"
+    else:
+        out_tangents = orthonormal_tangents(normals)
+        stats.fallback_tangent_primitives += 1
+        record["tangents"] = "fallback"
+    stats.records.append(record)
+
+    n = positions.shape[0]
+    vertices = np.zeros(n, dtype=fmt.VERTEX_DTYPE)
+    vertices["position"] = positions
+    vertices["normal"] = normals
+    if uv0 is not None:
+        vertices["uv0"] = uv0
+    vertices["tangent"] = out_tangents
+    if uv1 is not None:
+        vertices["uv1"] = uv1
+    return vertices, tri
+
+
+def _flat_normals(corner_positions: np.ndarray, stats: VertexStats) -> np.ndarray:
+    p = corner_positions.astype(np.float64).reshape(-1, 3, 3)
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    zero = length[:, 0] == 0.0
+    n = np.where(zero[:, None], (0.0, 0.0, 1.0), n / np.where(zero, 1.0, length[:, 0])[:, None])
+    stats.zero_normals_replaced += int(zero.sum()) * 3
+    return np.repeat(n.astype(np.float32), 3, axis=0)
+
+
+def _unit_normals(normals: np.ndarray, stats: VertexStats) -> np.ndarray:
+    length = np.linalg.norm(normals.astype(np.float64), axis=1)
+    off = np.abs(length - 1.0) > _UNIT_TOLERANCE
+    if not np.any(off):
+        return normals
+    out = normals.copy()
+    zero = length == 0.0
+    fix = off & ~zero
+    out[fix] = (normals[fix] / length[fix, None]).astype(np.float32)
+    out[zero] = (0.0, 0.0, 1.0)
+    stats.normalized_normals += int(fix.sum())
+    stats.zero_normals_replaced += int(zero.sum())
+    return out
+
+
+def _source_tangents(tangents: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Authored tangents: xyz normalised, w snapped to +-1; unusable ones take the fallback."""
+    xyz = tangents[:, :3].astype(np.float64)
+    length = np.linalg.norm(xyz, axis=1)
+    out = np.empty((tangents.shape[0], 4), dtype=np.float32)
+    ok = length > 0.0
+    out[ok, :3] = (xyz[ok] / length[ok, None]).astype(np.float32)
+    out[:, 3] = np.where(tangents[:, 3] < 0.0, -1.0, 1.0)
+    if not np.all(ok):
+        out[~ok] = orthonormal_tangents(normals[~ok])
+    return out
