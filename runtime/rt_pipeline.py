@@ -1,0 +1,378 @@
+"""The trace pipeline: SPIR-V from `shaders/`, a raygen/miss/closest-hit ray tracing pipeline,
+its shader binding table, and batched `trace`.
+
+SPIR-V is produced from the GLSL in `shaders/` by `glslangValidator --target-env vulkan1.2` on
+first use and cached under a name that includes the SHA-256 of the sources, so an edited shader
+is never served stale and nothing compiled is committed. The cache directory is
+``$HIMALAYA_SPV_DIR``, else ``build/spv`` of the source tree, else ``~/.cache/himalaya/spv``;
+``python -m runtime.rt_pipeline`` fills it ahead of time (for machines without glslang).
+
+Invariants:
+
+* Ray record (32 B): origin.xyz, tmin, direction.xyz, tmax; hit record (48 B): see `_RAW_HIT`.
+* Push constants (32 B): ray buffer address, hit buffer address, geometry info address, ray
+  count, launch width; ray i is launch (i % width, i // width).
+* The hit region holds max(TLAS SBT offset) + 1 copies of the one hit group, so any SBT offset a
+  file stores selects a valid record; the record stride is the aligned handle size.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from . import vk
+
+if TYPE_CHECKING:
+    from .device import Buffer, Device, GpuScene
+
+SHADER_DIR = Path(__file__).resolve().parent.parent / "shaders"
+STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
+INCLUDES = ("common.glsl",)
+GLSLANG_ARGS = ("--target-env", "vulkan1.2")
+ENV_SPV_DIR = "HIMALAYA_SPV_DIR"
+
+HIT_DTYPE = np.dtype([
+    ("hit", "?"), ("instance", "<i4"), ("custom_index", "<i4"), ("geometry", "<i4"),
+    ("primitive", "<i4"), ("t", "<f4"), ("u", "<f4"), ("v", "<f4"), ("normal", "<f4", 3),
+])
+"""What `GpuScene.trace` returns. Misses: hit False, ids -1, t inf, u v normal 0. `normal` is the
+interpolated shading normal in world space (unit length)."""
+
+_RAW_HIT = np.dtype([("hit", "<u4"), ("instance", "<u4"), ("custom_index", "<u4"),
+                     ("geometry", "<u4"), ("primitive", "<u4"), ("t", "<f4"), ("u", "<f4"),
+                     ("v", "<f4"), ("normal", "<f4", 3), ("pad", "<f4")])
+assert _RAW_HIT.itemsize == 48
+RAY_BYTES = 32
+PUSH_BYTES = 32
+FLT_MAX = float(np.finfo(np.float32).max)
+
+
+class ShaderBuildError(RuntimeError):
+    """glslangValidator is missing or rejected a shader."""
+
+
+def spirv_dir() -> Path:
+    env = os.environ.get(ENV_SPV_DIR)
+    if env:
+        return Path(env)
+    repo_build = SHADER_DIR.parent / "build"
+    if (SHADER_DIR.parent / "pyproject.toml").exists():
+        return repo_build / "spv"
+    return Path.home() / ".cache" / "himalaya" / "spv"
+
+
+def _source_hash() -> str:
+    h = hashlib.sha256()
+    h.update(" ".join(GLSLANG_ARGS).encode())
+    for name in (*INCLUDES, *STAGES):
+        h.update(name.encode() + b"\0" + (SHADER_DIR / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def spirv(stage: str) -> bytes:
+    """SPIR-V of one stage, compiled with glslangValidator on first use and cached by hash."""
+    digest = _source_hash()
+    out = spirv_dir() / f"{stage}.{digest}.spv"
+    if not out.exists():
+        compile_all(out.parent, digest)
+    return out.read_bytes()
+
+
+def compile_all(out_dir: Path, digest: str | None = None) -> list[Path]:
+    exe = shutil.which("glslangValidator")
+    if exe is None:
+        raise ShaderBuildError("glslangValidator not found (Debian: glslang-tools); or point "
+                               f"{ENV_SPV_DIR} at a folder of precompiled SPIR-V")
+    digest = digest or _source_hash()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for stage in STAGES:
+        dst = out_dir / f"{stage}.{digest}.spv"
+        tmp = dst.with_suffix(f".tmp{os.getpid()}")
+        proc = subprocess.run([exe, *GLSLANG_ARGS, "-o", str(tmp), str(SHADER_DIR / stage)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            tmp.unlink(missing_ok=True)
+            raise ShaderBuildError(f"glslangValidator {stage}:\n{proc.stdout}{proc.stderr}")
+        os.replace(tmp, dst)  # atomic: a parallel process never reads a half-written file
+        written.append(dst)
+    return written
+
+
+class TracePipeline:
+    """Pipeline, layout, descriptor set layout and SBT handles of one device."""
+
+    def __init__(self, device: Device) -> None:
+        self.device = device
+        d, procs = device.device, device.procs
+        keep: list[Any] = []
+        self._keep = keep
+        t0 = time.perf_counter()
+        stage_bits = (vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR, vk.VK_SHADER_STAGE_MISS_BIT_KHR,
+                      vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR)
+        modules = []
+        for stage in STAGES:
+            code = spirv(stage)
+            words = vk.ffi.new("uint32_t[]", len(code) // 4)
+            vk.ffi.memmove(words, code, len(code))
+            keep.append(words)
+            info = vk.new("VkShaderModuleCreateInfo", keep,
+                          sType=vk.VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO,
+                          codeSize=len(code), pCode=words)
+            m = vk.ffi.new("VkShaderModule *")
+            vk.check(vk.lib.vkCreateShaderModule(d, info, vk.ffi.NULL, m),
+                     "vkCreateShaderModule")
+            modules.append(m[0])
+        self._modules = modules
+        binding = vk.new("VkDescriptorSetLayoutBinding", keep, binding=0,
+                         descriptorType=vk.VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR,
+                         descriptorCount=1, stageFlags=vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR)
+        dsl_info = vk.new("VkDescriptorSetLayoutCreateInfo", keep,
+                          sType=vk.VK_STRUCTURE_TYPE_DESCRIPTOR_SET_LAYOUT_CREATE_INFO,
+                          bindingCount=1, pBindings=binding)
+        dsl = vk.ffi.new("VkDescriptorSetLayout *")
+        vk.check(vk.lib.vkCreateDescriptorSetLayout(d, dsl_info, vk.ffi.NULL, dsl),
+                 "vkCreateDescriptorSetLayout")
+        self.set_layout = dsl[0]
+        all_stages = sum(stage_bits)
+        push = vk.new("VkPushConstantRange", keep, stageFlags=all_stages, offset=0,
+                      size=PUSH_BYTES)
+        layouts = vk.ffi.new("VkDescriptorSetLayout[]", [self.set_layout])
+        keep.append(layouts)
+        pl_info = vk.new("VkPipelineLayoutCreateInfo", keep,
+                         sType=vk.VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO,
+                         setLayoutCount=1, pSetLayouts=layouts, pushConstantRangeCount=1,
+                         pPushConstantRanges=push)
+        pl = vk.ffi.new("VkPipelineLayout *")
+        vk.check(vk.lib.vkCreatePipelineLayout(d, pl_info, vk.ffi.NULL, pl),
+                 "vkCreatePipelineLayout")
+        self.layout = pl[0]
+        stages = []
+        for module, bit in zip(modules, stage_bits, strict=True):
+            stages.append(vk.new("VkPipelineShaderStageCreateInfo", keep,
+                                 sType=vk.VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO,
+                                 stage=bit, module=module, pName="main"))
+        unused = vk.VK_SHADER_UNUSED_KHR
+        general = vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_GENERAL_KHR
+        group_fields = [(general, 0, unused), (general, 1, unused),
+                        (vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, unused, 2)]
+        groups = [vk.new("VkRayTracingShaderGroupCreateInfoKHR", keep,
+                         sType=vk.VK_STRUCTURE_TYPE_RAY_TRACING_SHADER_GROUP_CREATE_INFO_KHR,
+                         type=gtype, generalShader=gen, closestHitShader=chit,
+                         anyHitShader=unused, intersectionShader=unused)
+                  for gtype, gen, chit in group_fields]
+        stage_arr = vk.structs("VkPipelineShaderStageCreateInfo", stages, keep)
+        group_arr = vk.structs("VkRayTracingShaderGroupCreateInfoKHR", groups, keep)
+        rt_info = vk.new("VkRayTracingPipelineCreateInfoKHR", keep,
+                         sType=vk.VK_STRUCTURE_TYPE_RAY_TRACING_PIPELINE_CREATE_INFO_KHR,
+                         stageCount=len(stages), pStages=stage_arr, groupCount=len(groups),
+                         pGroups=group_arr, maxPipelineRayRecursionDepth=1, layout=self.layout)
+        pipe = vk.ffi.new("VkPipeline *")
+        vk.check(procs.vkCreateRayTracingPipelinesKHR(d, vk.ffi.NULL, vk.ffi.NULL, 1, rt_info,
+                                                      vk.ffi.NULL, pipe),
+                 "vkCreateRayTracingPipelinesKHR")
+        self.pipeline = pipe[0]
+        info = device.info
+        hs = info.shader_group_handle_size
+        handles = vk.ffi.new("uint8_t[]", hs * len(groups))
+        vk.check(procs.vkGetRayTracingShaderGroupHandlesKHR(d, self.pipeline, 0, len(groups),
+                                                            hs * len(groups), handles),
+                 "vkGetRayTracingShaderGroupHandlesKHR")
+        self.handles = bytes(vk.ffi.buffer(handles))
+        self.handle_stride = _align(hs, info.shader_group_handle_alignment)
+        pool_size = vk.new("VkDescriptorPoolSize", keep,
+                           type=vk.VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR,
+                           descriptorCount=1)
+        pool_info = vk.new("VkDescriptorPoolCreateInfo", keep,
+                           sType=vk.VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO,
+                           maxSets=1, poolSizeCount=1, pPoolSizes=pool_size)
+        pool = vk.ffi.new("VkDescriptorPool *")
+        vk.check(vk.lib.vkCreateDescriptorPool(d, pool_info, vk.ffi.NULL, pool),
+                 "vkCreateDescriptorPool")
+        self.pool = pool[0]
+        alloc = vk.new("VkDescriptorSetAllocateInfo", keep,
+                       sType=vk.VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO,
+                       descriptorPool=self.pool, descriptorSetCount=1, pSetLayouts=layouts)
+        ds = vk.ffi.new("VkDescriptorSet *")
+        vk.check(vk.lib.vkAllocateDescriptorSets(d, alloc, ds), "vkAllocateDescriptorSets")
+        self.descriptor_set = ds[0]
+        self._bound_tlas: Any = None
+        self._sbt: Buffer | None = None
+        self._sbt_hit_records = 0
+        self._rays: Buffer | None = None
+        self._hits: Buffer | None = None
+        self.create_s = time.perf_counter() - t0
+
+    # --- resources sized to the request ----------------------------------------------------
+    def _ensure_sbt(self, hit_records: int) -> tuple[Any, Any, Any, Any]:
+        info = self.device.info
+        base = info.shader_group_base_alignment
+        stride = self.handle_stride
+        hs = info.shader_group_handle_size
+        rgen_size = _align(stride, base)
+        miss_off, miss_size = rgen_size, _align(stride, base)
+        hit_off, hit_size = miss_off + miss_size, _align(stride * hit_records, base)
+        if self._sbt is None or self._sbt_hit_records < hit_records:
+            self.device.destroy_buffer(self._sbt)
+            self._sbt = self.device.create_buffer(
+                hit_off + hit_size + base,
+                vk.VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR, host="write")
+            self._sbt_hit_records = hit_records
+            start = _align(self._sbt.address, base) - self._sbt.address
+            table = bytearray(hit_off + hit_size)
+            h = self.handles
+            table[0:hs] = h[0:hs]
+            table[miss_off:miss_off + hs] = h[hs:2 * hs]
+            for k in range(hit_records):
+                table[hit_off + k * stride:hit_off + k * stride + hs] = h[2 * hs:3 * hs]
+            self._sbt.write(start, bytes(table), len(table))
+        sbt_base = _align(self._sbt.address, base)
+        regions = []
+        for off, st, size in ((0, rgen_size, rgen_size), (miss_off, stride, miss_size),
+                              (hit_off, stride, hit_size)):
+            regions.append(vk.ffi.new("VkStridedDeviceAddressRegionKHR *",
+                                      {"deviceAddress": sbt_base + off, "stride": st,
+                                       "size": size}))
+        regions.append(vk.ffi.new("VkStridedDeviceAddressRegionKHR *"))  # no callables
+        return tuple(regions)  # type: ignore[return-value]
+
+    def _ensure_io(self, n: int) -> tuple[Buffer, Buffer]:
+        usage = vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT
+        if self._rays is None or self._rays.size < n * RAY_BYTES:
+            self.device.destroy_buffer(self._rays)
+            self.device.destroy_buffer(self._hits)
+            self._rays = self._hits = None
+            self._rays = self.device.create_buffer(n * RAY_BYTES, usage, host="write")
+            self._hits = self.device.create_buffer(n * _RAW_HIT.itemsize, usage, host="read")
+        assert self._hits is not None
+        return self._rays, self._hits
+
+    def _bind_tlas(self, gpu: GpuScene) -> None:
+        if self._bound_tlas is gpu.tlas:
+            return
+        keep: list[Any] = []
+        handles = vk.ffi.new("VkAccelerationStructureKHR[]", [gpu.tlas])
+        keep.append(handles)
+        as_write = vk.new(
+            "VkWriteDescriptorSetAccelerationStructureKHR", keep,
+            sType=vk.VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET_ACCELERATION_STRUCTURE_KHR,
+            accelerationStructureCount=1, pAccelerationStructures=handles)
+        write = vk.new("VkWriteDescriptorSet", keep,
+                       sType=vk.VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET,
+                       pNext=as_write, dstSet=self.descriptor_set, dstBinding=0,
+                       descriptorCount=1,
+                       descriptorType=vk.VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR)
+        vk.lib.vkDeviceWaitIdle(self.device.device)  # the set may be in use by nothing now
+        vk.lib.vkUpdateDescriptorSets(self.device.device, 1, write, 0, vk.ffi.NULL)
+        self._bound_tlas = gpu.tlas
+
+    # --- tracing ----------------------------------------------------------------------------
+    def trace(self, gpu: GpuScene, origins: Any, directions: Any, tmin: Any,
+              tmax: Any) -> np.ndarray:
+        o = np.asarray(origins, dtype=np.float32).reshape(-1, 3)
+        dirs = np.asarray(directions, dtype=np.float32).reshape(-1, 3)
+        n = len(o)
+        if dirs.shape != o.shape:
+            raise ValueError(f"{n} origins but {len(dirs)} directions")
+        lo = np.broadcast_to(np.asarray(tmin, dtype=np.float32), (n,))
+        hi = np.minimum(np.broadcast_to(np.asarray(tmax, dtype=np.float32), (n,)), FLT_MAX)
+        if not (np.all(np.isfinite(o)) and np.all(np.isfinite(dirs))
+                and np.all(np.isfinite(lo)) and not np.any(np.isnan(hi))):
+            raise ValueError("ray origins, directions and tmin must be finite (tmax may be inf)")
+        if np.any(lo < 0) or np.any(hi < lo):
+            raise ValueError("need 0 <= tmin <= tmax for every ray")
+        out = np.zeros(n, HIT_DTYPE)
+        if n == 0:
+            return out
+        info = self.device.info
+        max_w = max(1, min(info.max_compute_work_group_count[0] * 1, 1 << 16))
+        chunk = max(1, min(n, info.max_ray_dispatch_invocation_count or n,
+                           max_w * max(1, info.max_compute_work_group_count[1])))
+        rays, hits = self._ensure_io(min(n, chunk))
+        regions = self._ensure_sbt(gpu.max_sbt_offset + 1)
+        self._bind_tlas(gpu)
+        ginfo = gpu.buffers["geometry_info"].address
+        procs = self.device.procs
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
+            m = e - s
+            packed = np.empty((m, 8), np.float32)
+            packed[:, 0:3] = o[s:e]
+            packed[:, 3] = lo[s:e]
+            packed[:, 4:7] = dirs[s:e]
+            packed[:, 7] = hi[s:e]
+            rays.write(0, packed, packed.nbytes)
+            width = min(m, max_w)
+            height = -(-m // width)
+            push = np.array([rays.address, hits.address, ginfo], np.uint64).tobytes() \
+                + np.array([m, width], np.uint32).tobytes()
+            push_c = vk.ffi.new("uint8_t[]", push)
+
+            def record(cmd: Any, width: int = width, height: int = height,
+                       push_c: Any = push_c) -> None:
+                vk.lib.vkCmdBindPipeline(cmd, vk.VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR,
+                                         self.pipeline)
+                sets = vk.ffi.new("VkDescriptorSet[]", [self.descriptor_set])
+                vk.lib.vkCmdBindDescriptorSets(cmd, vk.VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR,
+                                               self.layout, 0, 1, sets, 0, vk.ffi.NULL)
+                vk.lib.vkCmdPushConstants(cmd, self.layout,
+                                          vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR
+                                          | vk.VK_SHADER_STAGE_MISS_BIT_KHR
+                                          | vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR,
+                                          0, PUSH_BYTES, push_c)
+                procs.vkCmdTraceRaysKHR(cmd, *regions, width, height, 1)
+                self.device.barrier(cmd, vk.VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR,
+                                    vk.VK_ACCESS_SHADER_WRITE_BIT, vk.VK_PIPELINE_STAGE_HOST_BIT,
+                                    vk.VK_ACCESS_HOST_READ_BIT)
+
+            self.last_trace_s = self.device.submit(record)
+            raw = hits.view(_RAW_HIT)[:m]
+            dst = out[s:e]
+            hit = raw["hit"] != 0
+            dst["hit"] = hit
+            for name in ("instance", "custom_index", "geometry", "primitive"):
+                dst[name] = np.where(hit, raw[name].astype(np.int64), -1)
+            dst["t"] = np.where(hit, raw["t"], np.float32(np.inf))
+            dst["u"] = np.where(hit, raw["u"], 0)
+            dst["v"] = np.where(hit, raw["v"], 0)
+            dst["normal"] = np.where(hit[:, None], raw["normal"], 0)
+        return out
+
+    def close(self) -> None:
+        d = self.device.device
+        vk.lib.vkDeviceWaitIdle(d)
+        for b in (self._sbt, self._rays, self._hits):
+            self.device.destroy_buffer(b)
+        vk.lib.vkDestroyPipeline(d, self.pipeline, vk.ffi.NULL)
+        vk.lib.vkDestroyDescriptorPool(d, self.pool, vk.ffi.NULL)
+        vk.lib.vkDestroyPipelineLayout(d, self.layout, vk.ffi.NULL)
+        vk.lib.vkDestroyDescriptorSetLayout(d, self.set_layout, vk.ffi.NULL)
+        for m in self._modules:
+            vk.lib.vkDestroyShaderModule(d, m, vk.ffi.NULL)
+
+
+def _align(x: int, a: int) -> int:
+    a = max(int(a), 1)
+    return (int(x) + a - 1) // a * a
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m runtime.rt_pipeline [OUT_DIR]``: compile every stage into the SPIR-V cache."""
+    args = sys.argv[1:] if argv is None else argv
+    out = Path(args[0]) if args else spirv_dir()
+    for p in compile_all(out):
+        print(p)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
