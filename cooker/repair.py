@@ -20,7 +20,8 @@ Which steps change the set of non-degenerate world-space triangles (tested):
 ================================  ===========================================================
 step                              effect on the non-degenerate triangles
 ================================  ===========================================================
-duplicate_vertices                none (positions are equal by definition)
+duplicate_vertices                none: positions are equal by definition; MeshLab also drops
+                                  faces with a repeated vertex index (zero area) here
 duplicate_faces                   removes repeats: faces on the same three vertices, in *either*
                                   winding, so a reversed twin (a two-sided wall) goes too
 null_faces                        none: removes only zero-area faces
@@ -118,6 +119,8 @@ class RepairStats:
 
 def _vertex_classes(positions: np.ndarray, attributes: dict[str, np.ndarray]) -> np.ndarray:
     """(V,) id equal for two vertices exactly when position and every attribute are bit-equal."""
+    if len(positions) == 0:
+        return np.zeros(0, dtype=np.int64)
     cols = [np.ascontiguousarray(positions, dtype=np.float32).reshape(len(positions), -1)]
     cols += [np.ascontiguousarray(a).reshape(len(positions), -1) for a in attributes.values()]
     raw = np.concatenate([c.view(np.uint8).reshape(len(positions), -1) for c in cols], axis=1)
@@ -199,7 +202,11 @@ def run_steps(
     steps: list[StepStats] = []
     for step in steps_to_run:
         if len(t) == 0:
-            steps.append(StepStats(step, "skipped", "no triangles"))
+            if step == "unreferenced_vertices" and len(vmap):  # with no face, none is referenced
+                steps.append(StepStats(step, "applied", vertices_removed=len(vmap)))
+                vmap = vmap[:0]
+            else:
+                steps.append(StepStats(step, "skipped", "no triangles"))
             continue
         cur_p = p[vmap]
         t0 = time.perf_counter()
