@@ -375,9 +375,12 @@ def _sat_axes(planes: np.ndarray, hull: FrustumHull) -> tuple[np.ndarray, np.nda
     proj = ax @ hull.points.T
     lo, hi = proj.min(axis=1), proj.max(axis=1)
     if len(hull.rays):
+        # An axis perpendicular to a ray (it is one of the edge x axis products) must not read
+        # the ray's rounding noise as a direction that leaves to infinity.
         rp = ax @ hull.rays.T
-        lo = np.where((rp < 0).any(axis=1), -np.inf, lo)
-        hi = np.where((rp > 0).any(axis=1), np.inf, hi)
+        tol = 1e-12 * np.linalg.norm(ax, axis=1)[:, None]
+        lo = np.where((rp < -tol).any(axis=1), -np.inf, lo)
+        hi = np.where((rp > tol).any(axis=1), np.inf, hi)
     return ax, lo, hi
 
 
