@@ -259,6 +259,24 @@ def test_sample_scene_exercises_what_it_promises(cooked_sample: Cooked) -> None:
     assert mats["normal_texcoord"].tolist().count(0) == 1
 
 
+def test_sample_header_hash_and_metadata_follow_format_md(cooked_sample: Cooked) -> None:
+    """docs/FORMAT.md's input_hash recipe and metadata keys, recomputed from the input files."""
+    import hashlib
+
+    check_cooks(cooked_sample)
+    scene = cooked_sample.scene
+    meta = scene.metadata
+    assert {"source", "cooker", "options", "stats", "primitives", "warnings"} <= set(meta)
+    assert meta["source"] == cooked_sample.source.name
+    h = hashlib.sha256(b"himalaya-cook input v1\0")
+    for part in (cooked_sample.source.read_bytes(), *cooked_sample.doc.buffers):
+        h.update(len(part).to_bytes(8, "little") + part)
+    h.update(json.dumps(meta["options"], sort_keys=True).encode())
+    at = fmt.HEADER_DTYPE.fields["input_hash"][1]  # raw bytes: numpy's S32 drops trailing NULs
+    assert scene.header.tobytes()[at:at + 32] == h.digest()
+    assert scene.flags == fmt.HeaderFlags.MORTON_ORDER
+
+
 def test_negative_model_fails_with_exit_1_and_leaves_no_file(negative_entry: dict[str, Any],
                                                               tmp_path: Path) -> None:
     output = tmp_path / "out.hscene"
