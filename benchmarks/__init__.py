@@ -1,0 +1,1 @@
+"""Benchmarks: measure and chart speed against accuracy (make bench)."""
