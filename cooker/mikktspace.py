@@ -80,11 +80,13 @@ def _thres_cos(angular_threshold_deg: float) -> np.float32:
     return np.float32(np.cos(np.float64(rad)))
 
 
-def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
+             float_equal: bool = True) -> np.ndarray:
     """(C,) int64 vertex id per corner; equal ids iff position, normal, uv compare equal.
 
-    Float equality, as the reference: +0.0 and -0.0 are one value (adding +0.0 maps -0 to +0)
-    and a corner with any NaN is never equal to another. Sort by a 64-bit hash of the 32 key
+    With ``float_equal`` (the reference's rule) +0.0 and -0.0 are one value (adding +0.0 maps
+    -0 to +0) and a corner with any NaN is never equal to another; without it, equality is of
+    the exact 32 key bytes. Sort by a 64-bit hash of the 32 key
     bytes, then compare neighbours exactly; a hash collision between different keys falls back
     to an exact lexicographic unique.
     """
@@ -93,7 +95,8 @@ def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray) -> np.
     key[:, 0:3] = positions
     key[:, 3:6] = normals
     key[:, 6:8] = uvs
-    key += np.float32(0.0)
+    if float_equal:
+        key += np.float32(0.0)
     words = key.view(np.uint32).astype(np.uint64)
     h = np.zeros(c, dtype=np.uint64)
     mult = np.uint64(0x9E3779B97F4A7C15)
@@ -114,7 +117,7 @@ def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray) -> np.
         new[1:] = diff
         ids = np.empty(c, dtype=np.int64)
         ids[order] = np.cumsum(new) - 1
-    nan = np.isnan(key).any(axis=1)
+    nan = np.isnan(key).any(axis=1) if float_equal else np.zeros(c, dtype=bool)
     if nan.any():
         ids[nan] = ids.max(initial=-1) + 1 + np.arange(int(nan.sum()))
     return ids

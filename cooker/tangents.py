@@ -1,0 +1,106 @@
+"""Per-corner tangents for the cooker: method dispatch, the never-zero fallback, and stats.
+
+Why a separate stage: the renderer needs a unit tangent orthogonal to the normal with w = +-1
+on every vertex (a zero or NaN tangent becomes NaN in the shader), while the exact method
+(cooker.mikktspace) legitimately yields nothing on some corners (no usable uv mapping around
+them). This module runs the chosen method on unwelded corners, keeps its result wherever it is
+usable, and substitutes cooker.basis.orthonormal_tangents (w = +1) elsewhere. The caller welds
+the corners again on the whole vertex afterwards, so vertices split exactly where tangents
+differ (mirrored uv seams).
+
+Methods: "mikktspace" (exact reference algorithm, what the normal maps were baked with) and
+"fast" (Lengyel per-vertex accumulation, cooker.tangents_lengyel; for charting).
+
+Invariants of the output (C, 4) float32: xyz unit length (within 1e-6), orthogonal to the
+corner's normal (within 1e-5 for unit normals), w exactly +1.0 or -1.0, never NaN or zero.
+A last Gram-Schmidt step against the normalised normal runs in float64 on every result; on
+exact-method output it is a no-op to float32 rounding (that output is already projected).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from cooker import mikktspace
+from cooker.basis import orthonormal_tangents
+from cooker.tangents_lengyel import lengyel_tangents
+
+METHODS = ("mikktspace", "fast")
+_MIN_LEN = 1e-6  # a projected tangent shorter than this (relative) is treated as unusable
+
+
+@dataclass(frozen=True)
+class TangentStats:
+    """What ran for one primitive (the cooker records this in the scene metadata)."""
+
+    method: str
+    corners: int
+    fallback_corners: int  # corners given the orthonormal fallback (w = +1)
+    degenerate_triangles: int  # equal-position corners (exact method; 0 for fast)
+    zero_uv_area_triangles: int  # reference "group with any" triangles (exact method)
+    groups: int  # exact method: 4-rule groups; fast: welded vertices
+    ordered_groups: int  # exact method: groups replayed in reference order (GWA neighbours)
+    split_corners: int  # exact method: corners whose angular sub-group is not their group
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
+                               method: str = "mikktspace") -> tuple[np.ndarray, TangentStats]:
+    """(C, 4) float32 tangents for unwelded triangle corners, plus what happened.
+
+    positions, normals (C, 3), uvs (C, 2), C = 3T, triangle t = rows 3t..3t+2 in source order.
+    Pass the normals as decoded from the source, before any renormalisation: MikkTSpace (and
+    the baker, and the oracle) projects with the normal exactly as given, and renormalising
+    int8/int16 or slightly off-unit authored normals first moves tangents by up to ~0.2 deg
+    (CesiumMilkTruck, *_Quantized). The output is made orthogonal to the normalised normal.
+    """
+    p = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
+    n = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
+    uv = np.ascontiguousarray(uvs, dtype=np.float32).reshape(-1, 2)
+    c = p.shape[0]
+    if c % 3 or n.shape[0] != c or uv.shape[0] != c:
+        raise ValueError(f"need 3*T corners with matching normals and uvs, got {c}, "
+                         f"{n.shape[0]}, {uv.shape[0]}")
+    if method == "mikktspace":
+        r = mikktspace.generate(p, n, uv)
+        xyz = r.tangent.astype(np.float64)
+        w = np.where(r.orient, -1.0, 1.0)  # glTF's sign is the negated raw MikkTSpace sign
+        ok = r.valid.copy()
+        extra = dict(degenerate_triangles=r.degenerate_triangles,
+                     zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
+                     ordered_groups=r.ordered_groups, split_corners=r.split_corners)
+    elif method == "fast":
+        xyz, w, ok = lengyel_tangents(p, n, uv)
+        extra = dict(degenerate_triangles=0, zero_uv_area_triangles=0,
+                     groups=int(mikktspace.weld_ids(p, n, uv, float_equal=False).max(
+                         initial=-1)) + 1, ordered_groups=0, split_corners=0)
+    else:
+        raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
+
+    nd = n.astype(np.float64)
+    nlen = np.linalg.norm(nd, axis=1)
+    nu = nd / np.where(nlen > 0, nlen, 1.0)[:, None]
+    proj = xyz - nu * np.sum(nu * xyz, axis=1, keepdims=True)
+    plen = np.linalg.norm(proj, axis=1)
+    ok &= np.isfinite(plen) & (plen > _MIN_LEN) & np.isfinite(nlen) & (nlen > 0)
+    out = np.empty((c, 4), dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out[:, :3] = proj / plen[:, None]
+    out[:, 3] = w
+    fb = ~ok
+    if fb.any():
+        safe_n = np.where((np.isfinite(nu).all(axis=1) & (nlen > 0))[:, None], nu,
+                          np.array([0.0, 0.0, 1.0]))
+        out[fb] = orthonormal_tangents(safe_n[fb]).astype(np.float64)
+    stats = TangentStats(method=method, corners=c, fallback_corners=int(fb.sum()), **extra)
+    return out.astype(np.float32), stats
+
+
+def corner_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
+                    method: str = "mikktspace") -> np.ndarray:
+    """(C, 4) float32 per-corner tangents; see `corner_tangents_with_stats`."""
+    return corner_tangents_with_stats(positions, normals, uvs, method)[0]
