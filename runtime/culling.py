@@ -21,6 +21,7 @@ Conventions and invariants (everything below relies on them):
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -97,6 +98,12 @@ def _active(planes: np.ndarray) -> np.ndarray:
 def _kappa(normals: np.ndarray) -> float:
     """Smallest ||N^-1||_inf over triples of plane normals: turns plane distances into a bound
     on coordinates (|q|_inf <= kappa * max_p |n_p . q|). Infinite when the normals span < 3D."""
+    return _kappa_cached(np.ascontiguousarray(normals, dtype=np.float64).tobytes())
+
+
+@functools.lru_cache(maxsize=256)
+def _kappa_cached(key: bytes) -> float:
+    normals = np.frombuffer(key, dtype=np.float64).reshape(-1, 3)
     best = np.inf
     for tri in itertools.combinations(range(len(normals)), 3):
         n3 = normals[list(tri)]
@@ -232,17 +239,21 @@ def visible_mask(planes: Any, aabb_min: Any, aabb_max: Any, *,
     if n == 0 or len(p) == 0:
         return out
     w = _weights(p, work)
+    chunk = max(1, min(chunk, n))
     tester = _BlockTester(p, chunk, work)
     paired = _paired_view(mn, mx)
     w_min, w_max = w[:3], w[3:]
+    tmp = None if paired is not None else np.empty((chunk, 8), work)
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
         d = tester.d[:e - s]
         if paired is not None:
             np.matmul(paired[s:e], w, out=d)
-        else:
+        else:  # two (C, 3) x (3, 8) products; BLAS takes any row stride
             np.matmul(mn[s:e], w_min, out=d)
-            d += mx[s:e] @ w_max
+            t = tmp[:e - s]
+            np.matmul(mx[s:e], w_max, out=t)
+            d += t
         out[s:e] = tester.keep_rows(d)
     return out
 
@@ -295,6 +306,7 @@ def cull_spheres(planes: Any, centres: Any, radii: Any, *, chunk: int = DEFAULT_
     w = w.astype(work)
     if len(p) > 7:
         raise ValueError("at most 7 planes that can reject")
+    chunk = max(1, min(chunk, n))
     tester = _BlockTester(p, chunk, work)
     mask = np.empty(n, np.bool_)
     for s in range(0, n, chunk):
