@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cooker.basis import orthonormal_tangents
+from cooker import mikktspace
 from cooker.tangents import corner_tangents_with_stats
 from tests import gltf_reference as gr
 from tests.conftest import CORPUS_DIR, SHARED_DIR
@@ -106,14 +106,12 @@ def test_mikktspace_matches_reference_per_corner(npz: Path) -> None:
         raws.append(fig["raw"])
         compared += fig["compared"]
         mismatched += fig["sign_mismatch"]
-        # Fallback corners carry exactly the orthonormal basis of the normal (w = +1); a corner
-        # where the reference produced a tangent must never have received it.
-        nu = nrm.astype(np.float64)
-        nu /= np.linalg.norm(nu, axis=1, keepdims=True)
-        fb = np.all(tan == orthonormal_tangents(nu), axis=1)
+        # The stage falls back exactly where the algorithm produced nothing; a corner where the
+        # reference produced a tangent must never be one of them.
+        produced = mikktspace.generate(pos, nrm, uv).valid
+        assert stats.fallback_corners == int(np.sum(~produced))
         ref_ok = (np.linalg.norm(ref[:, :3], axis=1) > 0.5) & ~np.all(ref == DEFAULT, axis=1)
-        fell_back_wrongly += int(np.sum(fb & ref_ok))
-        assert int(fb.sum()) >= stats.fallback_corners
+        fell_back_wrongly += int(np.sum(~produced & ref_ok))
     ang = np.concatenate(angles) if angles else np.zeros(0)
     raw = np.concatenate(raws) if raws else np.zeros(0)
     p999 = float(np.percentile(ang, 99.9)) if ang.size else 0.0
