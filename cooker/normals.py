@@ -103,21 +103,22 @@ def smooth_normals(positions: np.ndarray, indices: np.ndarray) -> np.ndarray:
         acc = np.stack(
             [np.bincount(corner_ids, weights=weights[:, c], minlength=u) for c in range(3)], axis=1
         )
-        # Fallback 1: the largest-area incident face, chosen deterministically by a sort.
-        live_ids = ids[t[live]]
-        corner_face = np.repeat(np.flatnonzero(live), 3)
-        corner_area = np.repeat(area2[live], 3)
-        order = np.lexsort((corner_face, -corner_area, live_ids.ravel()))
-        sorted_ids = live_ids.ravel()[order]
-        head = np.ones(sorted_ids.size, dtype=bool)
-        head[1:] = sorted_ids[1:] != sorted_ids[:-1]
-        best = np.tile(_FALLBACK, (u, 1))
-        best[sorted_ids[head]] = fn[corner_face[order][head]]
-
         length = np.linalg.norm(acc, axis=1)
         # A sum shorter than this is cancellation noise, not a direction.
         ok = length > 1e-12
-        out = np.where(ok[:, None], acc / np.where(ok, length, 1.0)[:, None], best)
+        out = np.where(ok[:, None], acc / np.where(ok, length, 1.0)[:, None], out)
+        if not ok.all():
+            # Fallback: the largest-area incident face, chosen deterministically by a sort; only
+            # the (rare) vertices that need it pay for it.
+            live_ids = ids[t[live]].ravel()
+            need = ~ok[live_ids]
+            corner_face = np.repeat(np.flatnonzero(live), 3)[need]
+            corner_area = np.repeat(area2[live], 3)[need]
+            vid = live_ids[need]
+            order = np.lexsort((corner_face, -corner_area, vid))
+            head = np.ones(order.size, dtype=bool)
+            head[1:] = vid[order][1:] != vid[order][:-1]
+            out[vid[order][head]] = fn[corner_face[order][head]]
     return out[ids].astype(np.float32)
 
 
