@@ -1,0 +1,425 @@
+"""The Vulkan runtime on a real device (lavapipe here; HIMALAYA_DEVICE=gpu picks a GPU).
+
+What is proved: every corpus model, cooked and loaded, traces like an independent CPU ray
+caster (embree) over the SOURCE glTF's world-space triangles; every GPU hit names a cooked
+triangle that contains the hit point at the reported barycentrics; hand-built scenes with
+mirrored instances, multi-geometry groups, degenerate groups, no geometry and a million
+triangles load and trace like a brute-force reference. The Khronos validation layer is on for
+the whole module and any message it sends fails the test that caused it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+import runtime
+from runtime import accel
+from runtime import format as fmt
+from runtime import synthetic as syn
+
+vk_binding = pytest.importorskip("vulkan")
+
+from cooker.writer import write_scene  # noqa: E402
+from runtime.device import Device, DeviceError  # noqa: E402
+
+pytestmark = pytest.mark.vulkan
+
+
+@pytest.fixture(scope="module")
+def device() -> Any:
+    try:
+        dev = Device(prefer="lavapipe", validation=True)
+    except DeviceError as exc:
+        pytest.skip(f"no Vulkan ray tracing device: {exc}")
+    yield dev
+    dev.close()
+    assert dev.messages == [], dev.messages
+
+
+@pytest.fixture(autouse=True)
+def no_validation_messages(request: pytest.FixtureRequest) -> Any:
+    yield
+    if "device" in request.fixturenames:
+        dev = request.getfixturevalue("device")
+        messages, dev.messages[:] = list(dev.messages), []
+        assert messages == [], "validation layer:\n" + "\n".join(messages)
+
+
+def _write(tmp_path: Path, name: str, tables: dict) -> Any:
+    path = tmp_path / f"{name}.hscene"
+    write_scene(path, tables, flags=0, input_hash=bytes(32))
+    return runtime.open(path)
+
+
+# --- references ---------------------------------------------------------------------------
+
+def brute_force(tris: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest hit (t, triangle index) of each ray, Möller-Trumbore in float64, no culling."""
+    a, b, c = (tris[:, k].astype(np.float64) for k in range(3))
+    e1, e2 = b - a, c - a
+    o64, d64 = o.astype(np.float64), d.astype(np.float64)
+    p = np.cross(d64[:, None, :], e2[None])
+    det = np.einsum("tk,rtk->rt", e1, p)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1), 0)
+    s = o64[:, None, :] - a[None]
+    u = np.einsum("rtk,rtk->rt", s, p) * inv
+    q = np.cross(s, e1[None])
+    v = np.einsum("rk,rtk->rt", d64, q) * inv
+    t = np.einsum("tk,rtk->rt", e2, q) * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0)
+    t = np.where(hit, t, np.inf)
+    idx = np.argmin(t, axis=1)
+    return t[np.arange(len(o)), idx], idx
+
+
+def embree_cast(tris: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Closest t per ray (inf on a miss) from embree over world triangles."""
+    if len(tris) == 0:
+        return np.full(len(o), np.inf)
+    rtcs = pytest.importorskip("embreex.rtcore_scene")
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, np.ascontiguousarray(tris, np.float32))
+    res = scene.run(np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
+                    output=1)
+    t = res["tfar"].astype(np.float64)
+    return np.where(res["geomID"] >= 0, t, np.inf)
+
+
+def cooked_hit_triangles(scene: Any, r: np.ndarray) -> np.ndarray:
+    """World corners (H, 3, 3) of the cooked triangle each hit names, through the same
+    instance -> custom index + geometry -> mesh -> local indices path the shader takes."""
+    inst = scene.tlas_instances[r["instance"]]
+    assert np.all(r["custom_index"] == (inst["custom_index_mask"] & fmt.MAX_CUSTOM_INDEX))
+    group = scene.groups[inst["group_id"].astype(np.int64)]
+    assert np.all(r["geometry"] < group["geometry_count"])
+    row = r["custom_index"].astype(np.int64) + r["geometry"]
+    mesh = scene.meshes[scene.geometries["mesh_id"][row].astype(np.int64)]
+    assert np.all(3 * r["primitive"] < mesh["index_count"])
+    corner = mesh["first_index"].astype(np.int64)[:, None] + 3 * r["primitive"][:, None] \
+        + np.arange(3)
+    local = scene.vertices["position"][mesh["first_vertex"].astype(np.int64)[:, None]
+                                       + scene.indices[corner]].astype(np.float64)
+    m = inst["transform"].astype(np.float64)
+    return np.einsum("hij,hkj->hki", m[:, :, :3], local) + m[:, None, :, 3]
+
+
+def check_hits_name_containing_triangles(scene: Any, o: np.ndarray, d: np.ndarray,
+                                         r: np.ndarray, tol: float) -> None:
+    h = r["hit"]
+    if not np.any(h):
+        return
+    rr = r[h]
+    w = cooked_hit_triangles(scene, rr)
+    p = o[h].astype(np.float64) + rr["t"][:, None].astype(np.float64) * d[h]
+    u, v = rr["u"].astype(np.float64)[:, None], rr["v"].astype(np.float64)[:, None]
+    q = w[:, 0] + u * (w[:, 1] - w[:, 0]) + v * (w[:, 2] - w[:, 0])
+    err = np.linalg.norm(p - q, axis=1)
+    assert err.max() <= tol, f"hit point {err.max():.3g} from its named triangle (tol {tol:.3g})"
+    eps = 1e-4
+    assert np.all((u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)), "barycentrics out of range"
+    n = np.linalg.norm(rr["normal"], axis=1)
+    assert np.all(np.abs(n - 1) < 1e-3), "shading normal is not unit length"
+
+
+def camera_rays(lo: np.ndarray, hi: np.ndarray, views: int = 6, res: int = 40
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole cameras on a sphere around the bounds (Fibonacci directions, off the axes so
+    rays do not run along axis-aligned edges), each a res x res grid covering the bounds."""
+    center = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    k = np.arange(views) + 0.5
+    phi = np.arccos(1 - 2 * k / views) + 0.1
+    theta = np.pi * (1 + 5**0.5) * k + 0.3
+    eyes_dir = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta),
+                         np.cos(phi)], 1)
+    origins, dirs = [], []
+    # Pixel centres off the grid's symmetry: a ray through the exact centre of the bounds
+    # often runs along an edge, where two watertight casters may legitimately disagree.
+    s = (np.arange(res) + 0.5 + 0.1234) / res * 2 - 1
+    sx, sy = np.meshgrid(s * 1.1, s * 1.1)
+    for e in eyes_dir:
+        eye = center + e * radius * 3
+        fwd = -e
+        up = np.array([0.0, 0.0, 1.0]) if abs(fwd[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        right = np.cross(fwd, up)
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        dd = fwd + (sx.reshape(-1, 1) * right + sy.reshape(-1, 1) * up) / 3 * 1.05
+        dd /= np.linalg.norm(dd, axis=1, keepdims=True)
+        origins.append(np.broadcast_to(eye, dd.shape))
+        dirs.append(dd)
+    return (np.concatenate(origins).astype(np.float32), np.concatenate(dirs).astype(np.float32))
+
+
+# --- device, validation -------------------------------------------------------------------
+
+def test_validation_messenger_reports_a_planted_error(device: Device) -> None:
+    """The no-message assertion is meaningful: a zero-size buffer is reported."""
+    from runtime import vk
+
+    keep: list[Any] = []
+    info = vk.new("VkBufferCreateInfo", keep, sType=vk.VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO,
+                  size=0, usage=vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT)
+    out = vk.ffi.new("VkBuffer *")
+    if vk.lib.vkCreateBuffer(device.device, info, vk.ffi.NULL, out) == vk.VK_SUCCESS:
+        vk.lib.vkDestroyBuffer(device.device, out[0], vk.ffi.NULL)
+    assert any("VUID-VkBufferCreateInfo-size" in m for m in device.messages)
+    device.messages.clear()
+
+
+def test_device_error_names_the_missing_extension(monkeypatch: pytest.MonkeyPatch,
+                                                  device: Device) -> None:
+    from runtime import device as device_mod
+
+    monkeypatch.setattr(device_mod, "REQUIRED_EXTENSIONS",
+                        (*device_mod.REQUIRED_EXTENSIONS, "VK_KHR_no_such_extension"))
+    with pytest.raises(DeviceError, match="VK_KHR_no_such_extension"):
+        Device(prefer="auto")
+
+
+def test_unknown_preference_and_env_override(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(DeviceError, match="unknown device preference"):
+        Device(prefer="tpu")
+    monkeypatch.setenv("HIMALAYA_DEVICE", "quantum")
+    with pytest.raises(DeviceError, match="quantum"):
+        Device(prefer="auto")
+
+
+def test_plan_batches_fits_budget_and_covers_in_order() -> None:
+    sizes = np.array([100, 50, 300, 10, 10, 90, 5])
+    batches = accel.plan_batches(sizes, 150)
+    assert batches[0][0] == 0 and batches[-1][1] == len(sizes)
+    assert all(a[1] == b[0] for a, b in zip(batches, batches[1:], strict=False))
+    for s, e in batches:
+        assert e - s == 1 or sizes[s:e].sum() <= 150
+    assert batches == [(0, 2), (2, 3), (3, 7)]
+    assert accel.plan_batches(np.array([], np.int64), 10) == []
+
+
+# --- hand-built scenes --------------------------------------------------------------------
+
+def _mixed_scene() -> tuple[dict, np.ndarray]:
+    """Two groups (one with two geometries), placed plain, mirrored, rotated+scaled; and the
+    world triangles in TLAS order for the brute-force reference."""
+    rng = np.random.default_rng(7)
+    tri = syn.Primitive(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.2]], np.float32),
+                        np.array([[0, 1, 2]], np.uint32))
+    pos = rng.normal(size=(30, 3)).astype(np.float32)
+    blob = syn.Primitive(pos, rng.integers(0, 30, size=(40, 3)).astype(np.uint32),
+                         opaque=False)
+    grid = syn.grid_mesh(6, size=2.0, z=-0.5)
+    mirror = np.diag([-1.0, 1, 1, 1])
+    mirror[:3, 3] = (3, 0, 0)
+    c, s = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, -s, 0, -2], [s, c, 0, 1], [0, 0, 1, 0.5], [0, 0, 0, 1]]) \
+        @ np.diag([1.5, 0.5, 1.0, 1])
+    placements = [syn.Placement(0), syn.Placement(1, mirror), syn.Placement(0, rot),
+                  syn.Placement(1, np.eye(4), flags=0)]
+    tables = syn.scene_tables([[tri, blob], [grid]], placements)
+    return tables, placements
+
+
+def _world_triangles(scene: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Every cooked triangle in world space, with its (instance, geometry, primitive) key."""
+    tris, keys = [], []
+    for i, inst in enumerate(scene.tlas_instances):
+        g = scene.groups[int(inst["group_id"])]
+        m = inst["transform"].astype(np.float64)
+        for k in range(int(g["geometry_count"])):
+            mesh_id = int(scene.geometries[int(g["first_geometry"]) + k]["mesh_id"])
+            local = scene.mesh_vertices(mesh_id)["position"][scene.mesh_indices(mesh_id)]
+            tris.append(local.astype(np.float64) @ m[:, :3].T + m[:, 3])
+            n = len(local)
+            keys.append(np.stack([np.full(n, i), np.full(n, k), np.arange(n)], 1))
+    return np.concatenate(tris), np.concatenate(keys)
+
+
+def test_mixed_scene_matches_brute_force(device: Device, tmp_path: Path) -> None:
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "mixed", tables)
+    gpu = device.load(scene)
+    tris, keys = _world_triangles(scene)
+    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    o, d = camera_rays(lo, hi, views=4, res=24)
+    r = gpu.trace(o, d)
+    t_ref, idx = brute_force(tris, o, d)
+    diag = float(np.linalg.norm(hi - lo))
+    assert np.array_equal(r["hit"], np.isfinite(t_ref))
+    both = r["hit"]
+    assert both.sum() > len(o) // 20
+    assert np.max(np.abs(r["t"][both] - t_ref[both])) <= 1e-4 * diag
+    # Where the reference's closest triangle is unambiguous, the GPU names the same one.
+    got = np.stack([r["instance"], r["geometry"], r["primitive"]], 1)[both]
+    same = np.all(got == keys[idx[both]], axis=1)
+    assert same.mean() > 0.99
+    check_hits_name_containing_triangles(scene, o, d, r, 1e-4 * diag)
+    assert np.all(r["t"][~both] == np.inf) and np.all(r["instance"][~both] == -1)
+
+
+def test_mirrored_instance_normals_follow_the_mirror(device: Device, tmp_path: Path) -> None:
+    """A grid facing +z mirrored through z: its world shading normal faces -z, hit from both
+    sides (double-sided: no culling)."""
+    grid = syn.grid_mesh(2, size=2.0)
+    flip = np.diag([1.0, 1, -1, 1])
+    flip[2, 3] = 1.0
+    scene = _write(tmp_path, "mirror", syn.scene_tables([[grid]], [syn.Placement(0, flip)]))
+    gpu = device.load(scene)
+    o = np.array([[0.1, 0.2, 5], [0.1, 0.2, -5]], np.float32)
+    d = np.array([[0, 0, -1], [0, 0, 1]], np.float32)
+    r = gpu.trace(o, d)
+    assert np.all(r["hit"])
+    np.testing.assert_allclose(r["t"], [4, 6], atol=1e-5)
+    np.testing.assert_allclose(r["normal"], [[0, 0, -1], [0, 0, -1]], atol=1e-6)
+
+
+def test_tmin_tmax_limit_the_hit(device: Device, tmp_path: Path) -> None:
+    grid_a, grid_b = syn.grid_mesh(2, z=0.0), syn.grid_mesh(2, z=-1.0)
+    scene = _write(tmp_path, "two", syn.scene_tables([[grid_a, grid_b]], [syn.Placement(0)]))
+    gpu = device.load(scene)
+    o = np.tile(np.array([[0.1, 0.1, 1]], np.float32), (3, 1))
+    d = np.tile(np.array([[0, 0, -1]], np.float32), (3, 1))
+    r = gpu.trace(o, d, tmin=np.array([0, 1.5, 0]), tmax=np.array([np.inf, np.inf, 0.5]))
+    assert r["hit"].tolist() == [True, True, False]
+    np.testing.assert_allclose(r["t"][:2], [1, 2], atol=1e-6)
+    assert r["geometry"][:2].tolist() == [0, 1]
+    with pytest.raises(ValueError):
+        gpu.trace(o, d, tmin=-1)
+
+
+def test_geometry_info_records_point_at_mesh_ranges(device: Device, tmp_path: Path) -> None:
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "ginfo", tables)
+    gpu = device.load(scene)
+    buf = gpu.buffers["geometry_info"]
+    if buf.mapped is None:
+        pytest.skip("geometry info lives in unmapped device memory on this device")
+    rec = buf.view(accel.GEOMETRY_INFO_DTYPE)[:len(scene.geometries)]
+    mesh = scene.meshes[scene.geometries["mesh_id"].astype(np.int64)]
+    assert np.array_equal(rec["vertex_address"], gpu.buffers["vertices"].address
+                          + mesh["first_vertex"].astype(np.uint64) * np.uint64(56))
+    assert np.array_equal(rec["index_address"], gpu.buffers["indices"].address
+                          + mesh["first_index"].astype(np.uint64) * np.uint64(4))
+    assert np.array_equal(rec["material"], scene.geometries["material_id"])
+    assert gpu.stats["geometry_info_bytes"] == 24 * len(scene.geometries)
+
+
+def test_zero_geometry_scene_loads_and_misses(device: Device, tmp_path: Path) -> None:
+    scene = _write(tmp_path, "empty", syn.scene_tables([], []))
+    gpu = device.load(scene)
+    assert gpu.stats["blas_count"] == 0 and gpu.stats["instances"] == 0
+    r = gpu.trace(np.zeros((5, 3)), np.tile([0.0, 0, 1], (5, 1)))
+    assert not r["hit"].any()
+
+
+def test_degenerate_only_group_loads(device: Device, tmp_path: Path) -> None:
+    """One group of zero-area triangles (a BLAS that no ray hits), one group whose only
+    primitive has no triangles (no BLAS, no instance), one real group."""
+    flat = syn.Primitive(np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2], [0, 0, 0]], np.float32),
+                         np.array([[0, 1, 2], [0, 3, 1], [1, 1, 1]], np.uint32),
+                         normals=np.zeros((4, 3), np.float32))
+    empty = syn.Primitive(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))
+    real = syn.grid_mesh(2, z=-3.0)
+    tables = syn.scene_tables([[flat], [empty], [real]],
+                              [syn.Placement(0), syn.Placement(1), syn.Placement(2)])
+    scene = _write(tmp_path, "degenerate", tables)
+    assert scene.groups["geometry_count"].tolist() == [1, 0, 1]
+    gpu = device.load(scene)
+    assert gpu.stats["blas_count"] == 2
+    o = np.array([[1, 1, 5], [0.5, 0.5, 5], [0.1, 0.1, 5]], np.float32)
+    d = np.array([[0, 0, -1]] * 3, np.float32)
+    r = gpu.trace(o, d)
+    # Rays through the zero-area triangles' line go on to the real grid (or miss).
+    assert np.all(~r["hit"] | (r["instance"] == 1))
+
+
+def test_build_variants_trace_identically(device: Device, tmp_path: Path) -> None:
+    """fast-build, uncompacted and a scratch budget of one BLAS per batch all give the same
+    hits as the default build."""
+    groups = [[syn.grid_mesh(4 + k, z=-k * 0.25)] for k in range(5)]
+    tables = syn.scene_tables(groups, [syn.Placement(k) for k in range(5)])
+    scene = _write(tmp_path, "variants", tables)
+    o, d = camera_rays(np.array([-0.5, -0.5, -1.0]), np.array([0.5, 0.5, 0.0]), 3, 20)
+    base = device.load(scene)
+    ref = base.trace(o, d)
+    assert base.stats["batches"] == 1
+    for opts in ({"fast_build": True}, {"compact": False}, {"scratch_budget": 1}):
+        g = device.load(scene, **opts)
+        r = g.trace(o, d)
+        assert np.array_equal(r["hit"], ref["hit"]), opts
+        np.testing.assert_allclose(r["t"][r["hit"]], ref["t"][ref["hit"]], rtol=1e-6)
+        if "scratch_budget" in opts:
+            assert g.stats["batches"] == 5
+        g.close()
+    base.close()
+
+
+def test_million_triangle_scene_loads(device: Device, tmp_path: Path) -> None:
+    grid = syn.grid_mesh(708, size=10.0)  # 1,002,528 triangles
+    scene = _write(tmp_path, "million", syn.scene_tables([[grid]], [syn.Placement(0)]))
+    gpu = device.load(scene)
+    assert gpu.stats["triangles"] == 2 * 708 * 708
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-4.9, 4.9, size=(4096, 2))
+    o = np.column_stack([xy, np.full(len(xy), 2.0)]).astype(np.float32)
+    r = gpu.trace(o, np.tile([0.0, 0, -1], (len(o), 1)))
+    assert r["hit"].all()
+    np.testing.assert_allclose(r["t"], 2.0, atol=1e-5)
+    check_hits_name_containing_triangles(scene, o, np.tile([0.0, 0, -1], (len(o), 1)), r, 1e-4)
+    gpu.close()
+
+
+def test_bad_index_is_rejected_before_any_build(device: Device, tmp_path: Path) -> None:
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "bad", tables)
+    idx = np.array(scene.indices)
+    idx[5] = 10_000  # past its mesh's vertex range: a GPU would read out of bounds
+    fake = SimpleNamespace(**{name: getattr(scene, name) for name in (
+        "vertices", "meshes", "instances", "groups", "geometries", "tlas_instances",
+        "materials", "path")}, indices=idx)
+    with pytest.raises(runtime.SceneFormatError, match="outside its mesh"):
+        device.load(fake)
+    bad_tlas = np.array(scene.tlas_instances)
+    bad_tlas["group_id"][0] = 99
+    fake.indices, fake.tlas_instances = scene.indices, bad_tlas
+    with pytest.raises(runtime.SceneFormatError, match="group"):
+        device.load(fake)
+
+
+# --- the corpus, cooked ---------------------------------------------------------------------
+
+def test_corpus_model_traces_like_its_source(device: Device, positive_entry: dict,
+                                             tmp_path_factory: pytest.TempPathFactory) -> None:
+    from cooker.pipeline import CookOptions, cook
+    from tests import gltf_reference as ref
+
+    out = tmp_path_factory.mktemp("cooked") / (Path(positive_entry["file"]).stem + ".hscene")
+    cook(positive_entry["file"], out, CookOptions())
+    scene = runtime.open(out)
+    src = ref.world_triangles(ref.load(positive_entry["file"])).astype(np.float64)
+    if len(src):
+        lo, hi = src.reshape(-1, 3).min(0), src.reshape(-1, 3).max(0)
+    else:
+        lo, hi = -np.ones(3), np.ones(3)
+    diag = max(float(np.linalg.norm(hi - lo)), 1e-6)
+    o, d = camera_rays(lo, hi, views=7, res=40)  # 11,200 rays: 99.99% leaves room for one
+    gpu = device.load(scene)
+    r = gpu.trace(o, d)
+    gpu.close()
+    t_ref = embree_cast(src, o, d)
+    hit_ref = np.isfinite(t_ref)
+    mismatch = r["hit"] != hit_ref
+    both = r["hit"] & hit_ref
+    far = np.zeros(len(o), bool)
+    far[both] = np.abs(r["t"][both] - t_ref[both]) > 1e-4 * diag
+    assert mismatch.mean() <= 1e-4, f"{mismatch.sum()} of {len(o)} rays disagree on hit/miss"
+    assert far.mean() <= 1e-4, \
+        f"{far.sum()} hits differ in t by more than 1e-4 of the diagonal"
+    check_hits_name_containing_triangles(scene, o, d, r, 1e-4 * diag)
