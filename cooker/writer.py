@@ -66,7 +66,8 @@ def build_scene_bytes(tables: Mapping[fmt.SectionKind, np.ndarray], *, flags: in
 
     out = bytearray(file_size)  # zero-filled: every padding byte is initialised
     header = np.zeros(1, dtype=fmt.HEADER_DTYPE)
-    header[0] = (fmt.MAGIC, fmt.FORMAT_VERSION, flags, file_size, len(kinds), 0, input_hash)
+    header[0] = (fmt.MAGIC, fmt.FORMAT_VERSION, flags, file_size, len(kinds), 0,
+                 np.frombuffer(input_hash, dtype=np.uint8))
     out[:fmt.HEADER_DTYPE.itemsize] = header.tobytes()
     out[fmt.HEADER_DTYPE.itemsize:table_end] = sections.tobytes()
     crc_at = fmt.HEADER_DTYPE.fields["header_crc"][1]

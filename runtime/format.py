@@ -64,7 +64,7 @@ HEADER_DTYPE = np.dtype(
         ("file_size", "<u8"),
         ("section_count", "<u4"),
         ("header_crc", "<u4"),
-        ("input_hash", "S32"),  # SHA-256 of every input byte and the canonical options
+        ("input_hash", "u1", (32,)),  # SHA-256 of every input byte and the canonical options
     ]
 )
 assert HEADER_DTYPE.itemsize == 64

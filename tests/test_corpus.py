@@ -272,7 +272,7 @@ def test_sample_header_hash_and_metadata_follow_format_md(cooked_sample: Cooked)
     for part in (cooked_sample.source.read_bytes(), *cooked_sample.doc.buffers):
         h.update(len(part).to_bytes(8, "little") + part)
     h.update(json.dumps(meta["options"], sort_keys=True).encode())
-    at = fmt.HEADER_DTYPE.fields["input_hash"][1]  # raw bytes: numpy's S32 drops trailing NULs
+    at = fmt.HEADER_DTYPE.fields["input_hash"][1]  # raw bytes of the u8[32] field
     assert scene.header.tobytes()[at:at + 32] == h.digest()
     assert scene.flags == fmt.HeaderFlags.MORTON_ORDER
 
