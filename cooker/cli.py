@@ -122,7 +122,7 @@ def inspect_summary(path: Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps outcomes to the documented exit codes."""
     try:
-        cli.main(args=argv, prog_name="himalaya-cook", standalone_mode=False)
+        rv = cli.main(args=argv, prog_name="himalaya-cook", standalone_mode=False)
     except CookError as exc:
         click.echo(f"error: {exc}", err=True)
         return EXIT_INVALID
@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         traceback.print_exc()
         click.echo(f"internal error: {type(exc).__name__}: {exc}", err=True)
         return EXIT_INTERNAL
-    return EXIT_OK
+    # Non-standalone click returns (not raises) the code of a command's ctx.exit(code).
+    return rv if isinstance(rv, int) and not isinstance(rv, bool) else EXIT_OK
 
 
 if __name__ == "__main__":
