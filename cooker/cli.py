@@ -119,6 +119,55 @@ def inspect_summary(path: Path) -> dict[str, Any]:
         }
 
 
+@cli.command("validate")
+@click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--format", "fmt_name", type=click.Choice(["text", "json", "junit"]),
+              default="text", show_default=True, help="Report format (junit: one testcase "
+              "per file).")
+@click.option("--fail-on", type=click.Choice(["error", "warning"]), default=None,
+              help="Lowest severity that fails the run (exit 1)  [default: error, or config].")
+@click.option("--ignore", "ignore", multiple=True, metavar="CODE",
+              help="Drop findings with this code (repeatable; codes in docs/VALIDATION.md).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="JSON or TOML file: ignore, fail_on, limits, cook, max_locations.")
+@click.option("--max-elements", type=click.IntRange(min=1), default=None,
+              help="Largest accessor count accepted  [default: the cooker's limit].")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the report to this file instead of stdout.")
+def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
+                 ignore: tuple[str, ...], config_path: Path | None, max_elements: int | None,
+                 output: Path | None) -> None:
+    """Validate glTF/GLB sources and .hscene files (folders recurse).
+
+    Exit 0: clean or only findings below --fail-on; 1: findings at or above it; 2: usage.
+    """
+    from .validate import (
+        RENDERERS,
+        ConfigError,
+        exit_code,
+        load_config,
+        make_config,
+        validate_paths,
+    )
+
+    try:
+        values = load_config(config_path) if config_path is not None else None
+        config = make_config(values, fail_on=fail_on, ignore=ignore, max_elements=max_elements)
+        reports = validate_paths(list(paths), config)
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from None
+    if not reports:
+        raise click.UsageError("no .gltf, .glb or .hscene files found under the given paths")
+    text = RENDERERS[fmt_name](reports, config.fail_on)
+    if output is not None:
+        output.write_text(text + "\n", encoding="utf-8")
+    else:
+        click.echo(text)
+    code = exit_code(reports, config.fail_on)
+    if code:
+        raise click.exceptions.Exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps outcomes to the documented exit codes."""
     try:
