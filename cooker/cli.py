@@ -168,6 +168,32 @@ def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
         raise click.exceptions.Exit(code)
 
 
+@cli.command("render")
+@click.argument("scene", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Output .png path.")
+@click.option("--width", type=click.IntRange(min=1, max=16384), default=640, show_default=True)
+@click.option("--height", type=click.IntRange(min=1, max=16384), default=480, show_default=True)
+@click.option("--mode", type=click.Choice(["normals", "ids"]), default="normals",
+              show_default=True, help="Shading normals, or a colour per (instance, geometry).")
+@click.option("--device", "prefer", type=click.Choice(["auto", "lavapipe", "gpu"]),
+              default="auto", show_default=True, help="Vulkan device (HIMALAYA_DEVICE overrides).")
+def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
+               prefer: str) -> None:
+    """Render SCENE (.hscene) to a PNG by tracing one ray per pixel on a Vulkan device."""
+    from runtime.device import DeviceError
+
+    from .render import render
+
+    try:
+        info = render(scene, output, width, height, mode, prefer)  # type: ignore[arg-type]
+    except DeviceError as exc:
+        click.echo(f"error: {exc}", err=True)
+        raise click.exceptions.Exit(EXIT_INTERNAL) from None
+    click.echo(f"{output}: {width}x{height} {mode} on {info['device']}, "
+               f"{100 * float(info['hit_fraction']):.1f}% of pixels hit")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: maps outcomes to the documented exit codes."""
     try:

@@ -423,3 +423,32 @@ def test_corpus_model_traces_like_its_source(device: Device, positive_entry: dic
     assert far.mean() <= 1e-4, \
         f"{far.sum()} hits differ in t by more than 1e-4 of the diagonal"
     check_hits_name_containing_triangles(scene, o, d, r, 1e-4 * diag)
+
+
+# --- render ---------------------------------------------------------------------------------
+
+def test_render_writes_a_png_of_the_scene(device: Device, tmp_path: Path) -> None:
+    """The picture is decodable by an independent PNG reader, framed on the scene (the centre
+    pixel hits, the corners miss) and coloured by the world normal of what was hit."""
+    mpimg = pytest.importorskip("matplotlib.image")
+    from cooker.render import BACKGROUND, render
+
+    grid = syn.grid_mesh(4, size=2.0)
+    rot = np.eye(4)
+    rot[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]  # +z normal -> -y
+    scene_path = tmp_path / "render.hscene"
+    write_scene(scene_path, syn.scene_tables([[grid]], [syn.Placement(0, rot)]), flags=0,
+                input_hash=bytes(32))
+    out = tmp_path / "out.png"
+    info = render(scene_path, out, 64, 48, "normals", prefer=device.info.is_lavapipe
+                  and "lavapipe" or "gpu")
+    img = (mpimg.imread(out) * 255).round().astype(np.uint8)
+    assert img.shape == (48, 64, 3)
+    assert 0 < info["hit_fraction"] < 1
+    assert np.array_equal(img[0, 0], BACKGROUND)
+    # Seen from +y... the camera sits at +y, the plane's world normal is -y or +y: g = 0 or 255.
+    assert img[24, 32, 1] in (0, 1, 254, 255) and not np.array_equal(img[24, 32], BACKGROUND)
+    out_ids = tmp_path / "ids.png"
+    render(scene_path, out_ids, 32, 24, "ids", prefer=device.info.is_lavapipe
+           and "lavapipe" or "gpu")
+    assert mpimg.imread(out_ids).shape == (24, 32, 3)
