@@ -55,6 +55,9 @@ class BuildOptions:
     """ALLOW_COMPACTION, then a compacted-size query and a COMPACT copy; originals are freed."""
     scratch_budget: int = DEFAULT_SCRATCH_BUDGET
     """Bytes of BLAS scratch per batch; BLASes build in as few sequential batches as fit."""
+    compact_below: float = 0.97
+    """Run the COMPACT copies only when compacted / original total storage is below this (a copy
+    that frees under 3% is pure cost); values above 1 always copy."""
 
 
 def _struct_dtype(ctype: str, fields: dict[str, tuple[str, str]]) -> np.dtype:
@@ -387,6 +390,7 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
         # 2b. compaction -----------------------------------------------------------------
         t = time.perf_counter()
         times["compaction_copy_s"] = 0.0
+        compaction_skipped = False
         if query_pool is not None:
             sizes = np.zeros(nblas, np.uint64)
             vk.check(vk.lib.vkGetQueryPoolResults(
@@ -398,6 +402,10 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
             if np.any(csize <= 0) or np.any(csize > as_size):
                 raise RuntimeError("driver reported an impossible compacted size")
             c_off = np.concatenate([[0], np.cumsum(align_up(csize, AS_STORAGE_ALIGNMENT))])
+            # A copy that frees (almost) nothing is pure cost: lavapipe reports compacted ==
+            # original for every BLAS. The query still ran; the stats say it was skipped.
+            compaction_skipped = bool(c_off[-1] >= options.compact_below * as_off[-1])
+        if query_pool is not None and not compaction_skipped:
             compact_buf = device.create_buffer(int(c_off[-1]), storage_usage)
             compacted = [_create_as(device, compact_buf, int(c_off[b]), int(csize[b]),
                                     vk.VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR)
@@ -513,7 +521,8 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
         "instances": ninst,
         "batches": len(batches),
         "build_flags": "fast_build" if options.fast_build else "fast_trace",
-        "compacted": bool(options.compact and nblas),
+        "compacted": bool(options.compact and nblas and not compaction_skipped),
+        "compaction_skipped": compaction_skipped,
         "staged_upload": bool(staged_v or staged_i),
         "vertex_bytes": int(scene.vertices.nbytes),
         "index_bytes": int(scene.indices.nbytes),
@@ -521,6 +530,7 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
         "instance_bytes": int(inst.nbytes),
         "blas_bytes_uncompacted": blas_bytes,
         "blas_bytes": compacted_bytes,
+        "blas_bytes_compacted_query": int(c_off[-1]) if query_pool is not None else None,
         "blas_scratch_bytes": batch_scratch,
         "tlas_bytes": tlas_size,
         "tlas_scratch_bytes": tscratch,

@@ -350,13 +350,18 @@ def test_build_variants_trace_identically(device: Device, tmp_path: Path) -> Non
     base = device.load(scene)
     ref = base.trace(o, d)
     assert base.stats["batches"] == 1
-    for opts in ({"fast_build": True}, {"compact": False}, {"scratch_budget": 1}):
+    # compact_below=2 forces the COMPACT copies even where they save nothing (lavapipe).
+    for opts in ({"fast_build": True}, {"compact": False}, {"scratch_budget": 1},
+                 {"compact_below": 2.0}):
         g = device.load(scene, **opts)
         r = g.trace(o, d)
         assert np.array_equal(r["hit"], ref["hit"]), opts
         np.testing.assert_allclose(r["t"][r["hit"]], ref["t"][ref["hit"]], rtol=1e-6)
         if "scratch_budget" in opts:
             assert g.stats["batches"] == 5
+        if "compact_below" in opts:
+            assert g.stats["compacted"] and g.stats["times"]["compaction_copy_s"] > 0
+            assert g.stats["blas_bytes"] <= g.stats["blas_bytes_uncompacted"]
         g.close()
     base.close()
 

@@ -1,0 +1,193 @@
+"""Vulkan runtime speed: upload, BLAS and TLAS builds, tracing, and what the build flags cost.
+
+Measured on whatever `runtime.Device()` picks (HIMALAYA_DEVICE=lavapipe|gpu overrides):
+
+* upload GiB/s: vertex + index bytes over the upload phase (mmap -> mapped buffer memcpy);
+* BLAS M triangles/s: triangles over the one batched build submission (submit to fence);
+* TLAS M instances/s: instances over the TLAS build submission, plus the host patch time;
+* trace M rays/s: one dispatch of a camera's rays (submit to fence), and the whole `trace` call;
+* load / raw build: the whole `device.load` over the two build submissions (goal <= 1.25);
+* build time vs trace time vs memory for fast-trace, fast-build and compacted builds (chart).
+
+The scenes are synthetic and spatially ordered (grid patches, instances in row order), as the
+cooker's Morton order makes real ones: lavapipe's BVH follows input order.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime import format as fmt
+from runtime import synthetic as syn
+
+
+def _terrain_tables(groups: int, n: int) -> dict:
+    """`groups` grid patches of 2 n^2 triangles each, tiled in a row-major square."""
+    side = int(np.ceil(np.sqrt(groups)))
+    prims = [[syn.grid_mesh(n, size=1.0, z=0.02 * (g % 7))] for g in range(groups)]
+    places = []
+    for g in range(groups):
+        t = np.eye(4)
+        t[:3, 3] = (g % side, g // side, 0)
+        places.append(syn.Placement(g, t))
+    return syn.scene_tables(prims, places)
+
+
+def _instanced_tables(count: int) -> dict:
+    """One quad placed `count` times on a row-major grid; tables filled vectorized."""
+    tables = syn.scene_tables([[syn.grid_mesh(1, size=0.8)]], [syn.Placement(0)])
+    side = int(np.ceil(np.sqrt(count)))
+    k = np.arange(count)
+    tlas = np.zeros(count, fmt.TLAS_INSTANCE_DTYPE)
+    tlas["transform"][:, 0, 0] = tlas["transform"][:, 1, 1] = tlas["transform"][:, 2, 2] = 1
+    tlas["transform"][:, 0, 3] = k % side
+    tlas["transform"][:, 1, 3] = k // side
+    tlas["custom_index_mask"] = 0xFF << 24
+    tlas["sbt_offset_flags"] = int(fmt.InstanceFlags.TRIANGLE_FACING_CULL_DISABLE) << 24
+    inst = np.zeros(count, fmt.INSTANCE_DTYPE)
+    inst["transform"][:] = np.eye(4, dtype=np.float32)
+    inst["transform"][:, 0, 3] = k % side
+    inst["transform"][:, 1, 3] = k // side
+    inst["aabb_min"] = np.column_stack([k % side - 0.4, k // side - 0.4, np.zeros(count)])
+    inst["aabb_max"] = np.column_stack([k % side + 0.4, k // side + 0.4, np.zeros(count)])
+    tables[fmt.SectionKind.TLAS_INSTANCES] = tlas
+    tables[fmt.SectionKind.INSTANCES] = inst
+    return tables
+
+
+def _down_rays(lo: np.ndarray, hi: np.ndarray, res: int) -> tuple[np.ndarray, np.ndarray]:
+    """A res x res fan of rays from above the scene's centre looking down over all of it."""
+    center = (lo + hi) / 2
+    eye = center + np.array([0.0, 0.0, max(hi[0] - lo[0], hi[1] - lo[1])])
+    s = (np.arange(res) + 0.5) / res - 0.5
+    gx, gy = np.meshgrid(s, s)
+    d = np.column_stack([gx.ravel(), gy.ravel(), -np.ones(gx.size)])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(eye, d.shape).astype(np.float32), d.astype(np.float32)
+
+
+def _load_and_trace(device: Any, scene: Any, rays: tuple[np.ndarray, np.ndarray],
+                    **opts: Any) -> dict:
+    gpu = device.load(scene, **opts)
+    gpu.trace(rays[0][:1024], rays[1][:1024])  # pipeline JIT + SBT outside the timing
+    t0 = time.perf_counter()
+    hits = gpu.trace(*rays)
+    trace_wall = time.perf_counter() - t0
+    trace_gpu = device.trace_pipeline().last_trace_s
+    st = gpu.stats
+    gpu.close()
+    t = st["times"]
+    return {
+        "stats": st,
+        "hit_fraction": float(hits["hit"].mean()),
+        "trace_gpu_s": trace_gpu,
+        "trace_wall_s": trace_wall,
+        "trace_mrays_per_s": len(rays[0]) / trace_gpu / 1e6,
+        "trace_call_mrays_per_s": len(rays[0]) / trace_wall / 1e6,
+        "upload_gib_per_s": (st["vertex_bytes"] + st["index_bytes"]) / max(t["upload_s"], 1e-9)
+        / 2**30,
+        "blas_mtris_per_s": st["triangles"] / max(t["blas_build_s"], 1e-9) / 1e6,
+        "load_over_raw_build": t["total_s"] / max(t["raw_build_s"], 1e-9),
+    }
+
+
+def run(out_dir: Path, quick: bool) -> dict:
+    import runtime
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    groups, n = (32, 128) if quick else (128, 128)  # 1.05M or 4.2M triangles
+    instances = 100_000 if quick else 1_000_000
+    res = 512 if quick else 1024
+    t0 = time.perf_counter()
+    device = runtime.Device()
+    device_s = time.perf_counter() - t0
+    result: dict[str, Any] = {"device": device.name, "device_create_s": device_s,
+                              "instance_s": device.timings["instance_s"], "quick": quick}
+    with tempfile.TemporaryDirectory() as tmp:
+        from cooker.writer import write_scene
+
+        terrain_path = Path(tmp) / "terrain.hscene"
+        write_scene(terrain_path, _terrain_tables(groups, n), flags=0, input_hash=bytes(32))
+        terrain = runtime.open(terrain_path, verify_checksums=False)
+        lo, hi = terrain.instances["aabb_min"].min(0), terrain.instances["aabb_max"].max(0)
+        rays = _down_rays(lo, hi, res)
+        variants = {
+            "fast_trace": {"fast_build": False, "compact": False},
+            "fast_build": {"fast_build": True, "compact": False},
+            # forced COMPACT copies: shows their cost where they save nothing (lavapipe)
+            "compacted": {"fast_build": False, "compact": True, "compact_below": 2.0},
+            "default": {},
+        }
+        result["variants"] = {name: _load_and_trace(device, terrain, rays, **opts)
+                              for name, opts in variants.items()}
+        small = _load_and_trace(device, terrain, rays, compact=True, scratch_budget=8 << 20)
+        result["batched_8mib_scratch"] = {"batches": small["stats"]["batches"],
+                                          "blas_mtris_per_s": small["blas_mtris_per_s"]}
+
+        inst_path = Path(tmp) / "instances.hscene"
+        write_scene(inst_path, _instanced_tables(instances), flags=0, input_hash=bytes(32))
+        inst_scene = runtime.open(inst_path, verify_checksums=False)
+        gpu = device.load(inst_scene)
+        t = gpu.stats["times"]
+        result["tlas"] = {"instances": instances, "build_s": t["tlas_build_s"],
+                          "host_patch_upload_s": t["instances_s"],
+                          "minstances_per_s": instances / max(t["tlas_build_s"], 1e-9) / 1e6,
+                          "bytes": gpu.stats["tlas_bytes"]}
+        gpu.close()
+        terrain.close()
+        inst_scene.close()
+    device.close()
+    main = result["variants"]["default"]
+    forced = result["variants"]["compacted"]
+    result["headline"] = {
+        "device": result["device"],
+        "triangles": main["stats"]["triangles"],
+        "upload_gib_per_s": main["upload_gib_per_s"],
+        "blas_mtris_per_s": main["blas_mtris_per_s"],
+        "tlas_minstances_per_s": result["tlas"]["minstances_per_s"],
+        "trace_mrays_per_s": main["trace_mrays_per_s"],
+        "load_over_raw_build": main["load_over_raw_build"],
+        "compaction_saved_fraction": 1 - forced["stats"]["blas_bytes"]
+        / forced["stats"]["blas_bytes_uncompacted"],
+        "default_compaction_skipped": main["stats"]["compaction_skipped"],
+        "load_over_raw_build_forced_compaction": forced["load_over_raw_build"],
+    }
+    (out_dir / "bench_runtime.json").write_text(json.dumps(result, indent=2, default=float))
+    _chart(result, out_dir / "bench_runtime.png")
+    return result["headline"]
+
+
+def _chart(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result["variants"])
+    v = result["variants"]
+    panels = [
+        ("BLAS build (ms)", [v[k]["stats"]["times"]["blas_build_s"] * 1e3 for k in names]),
+        ("compaction copy (ms)", [v[k]["stats"]["times"]["compaction_copy_s"] * 1e3
+                                  for k in names]),
+        ("trace (ms)", [v[k]["trace_gpu_s"] * 1e3 for k in names]),
+        ("BLAS memory (MiB)", [v[k]["stats"]["blas_bytes"] / 2**20 for k in names]),
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.8))
+    for ax, (title, values) in zip(axes, panels, strict=True):
+        ax.bar(names, values, color=["#4c72b0", "#dd8452", "#55a868", "#8172b3"][:len(names)])
+        ax.set_title(title)
+        ax.tick_params(axis="x", rotation=20)
+        for i, val in enumerate(values):
+            ax.text(i, val, f"{val:.1f}", ha="center", va="bottom", fontsize=8)
+    tris = v[names[0]]["stats"]["triangles"]
+    fig.suptitle(f"{result['device']}: {tris / 1e6:.2f}M triangles, "
+                 f"{len(v) and v[names[0]]['stats']['blas_count']} BLAS")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
