@@ -277,12 +277,15 @@ def bounding_spheres(aabb_min: Any, aabb_max: Any) -> tuple[np.ndarray, np.ndarr
     mx = np.asarray(aabb_max, dtype=np.float64)
     centre = 0.5 * (mn + mx)
     radius = 0.5 * np.linalg.norm(mx - mn, axis=1)
-    c32 = centre.astype(np.float32)
+    packed = np.empty((len(centre), 4), np.float32)  # [cx cy cz r]: one BLAS operand
+    c32 = packed[:, :3]
+    c32[:] = centre
     # The float32 centre moved by up to |c - c32|: grow the radius by that, then round up.
     r = radius + np.linalg.norm(centre - c32.astype(np.float64), axis=1)
     r32 = r.astype(np.float32)
-    r32 = np.where(r32.astype(np.float64) < r, np.nextafter(r32, np.float32(np.inf)), r32)
-    return c32, r32
+    packed[:, 3] = np.where(r32.astype(np.float64) < r, np.nextafter(r32, np.float32(np.inf)),
+                            r32)
+    return c32, packed[:, 3]
 
 
 def cull_spheres(planes: Any, centres: Any, radii: Any, *, chunk: int = DEFAULT_CHUNK
@@ -301,9 +304,18 @@ def cull_spheres(planes: Any, centres: Any, radii: Any, *, chunk: int = DEFAULT_
     n = c.shape[0]
     if n == 0 or len(p) == 0:
         return np.arange(n, dtype=np.uint32)
-    w = np.zeros((3, 8))
-    w[:, :len(p)] = p[:, :3].T
+    w = np.zeros((4, 8))
+    w[:3, :len(p)] = p[:, :3].T
+    w[3, :] = 1.0  # + r on every plane; column 7 (no plane) becomes r for the rounding bound
     w = w.astype(work)
+    packed = None
+    if (c.ndim == 2 and r.ndim == 1 and c.strides[1] == work.itemsize
+            and r.strides[0] == c.strides[0]
+            and r.__array_interface__["data"][0] - c.__array_interface__["data"][0]
+            == 3 * work.itemsize):
+        # radius follows the centre in memory (as `bounding_spheres` lays them out)
+        packed = np.lib.stride_tricks.as_strided(c, shape=(n, 4), strides=(c.strides[0],
+                                                 work.itemsize), writeable=False)
     if len(p) > 7:
         raise ValueError("at most 7 planes that can reject")
     chunk = max(1, min(chunk, n))
@@ -312,10 +324,12 @@ def cull_spheres(planes: Any, centres: Any, radii: Any, *, chunk: int = DEFAULT_
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
         d = tester.d[:e - s]
-        np.matmul(c[s:e], w, out=d)
-        # The sphere's farthest point along every unit normal; column 7 (weight 0) becomes r,
-        # which feeds the rounding bound.
-        d += r[s:e, None]
+        # The sphere's farthest point along every unit normal: n . c + r.
+        if packed is not None:
+            np.matmul(packed[s:e], w, out=d)
+        else:
+            np.matmul(c[s:e], w[:3], out=d)
+            d += r[s:e, None]
         mask[s:e] = tester.keep_rows(d)
     return np.flatnonzero(mask).astype(np.uint32)
 
