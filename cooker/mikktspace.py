@@ -97,14 +97,16 @@ def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
     key[:, 6:8] = uvs
     if float_equal:
         key += np.float32(0.0)
-    words = key.view(np.uint32).astype(np.uint64)
-    h = np.zeros(c, dtype=np.uint64)
+    words = key.view(np.uint64)  # (C, 4): two float32 per word
+    h = words[:, 0].copy()
     mult = np.uint64(0x9E3779B97F4A7C15)
     with np.errstate(over="ignore"):
-        for j in range(8):
-            h = (h ^ words[:, j]) * mult
-            h ^= h >> np.uint64(29)
-    order = np.argsort(h, kind="stable")
+        for j in range(1, 5):  # four key words, then a final mix; not a loop over data
+            h *= mult
+            h ^= h >> np.uint64(31)
+            if j < 4:
+                h ^= words[:, j]
+    order = np.argsort(h)
     ks = words[order]
     hs = h[order]
     diff = np.any(ks[1:] != ks[:-1], axis=1)
@@ -193,7 +195,8 @@ def _pair_edges(w: np.ndarray, good_tris: np.ndarray, n_ids: int):
     hi = np.maximum(a, b)
     fwd = a < b
     key = lo * np.int64(n_ids) + hi
-    s = np.lexsort((f, fwd, key))
+    # Entries are in triangle order, so a stable sort by (edge, direction) keeps that order.
+    s = np.argsort(key * 2 + fwd, kind="stable")
     ks = key[s]
     fw = fwd[s]
     m = s.size
