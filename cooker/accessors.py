@@ -94,11 +94,12 @@ class AccessorReader:
         doc = self.doc
         acc = self._accessor(index, pointer)
         ptr = f"/accessors/{index}"
-        dtype = COMPONENT_DTYPES.get(acc.componentType)  # type: ignore[arg-type]
+        ctype = acc.componentType
+        dtype = COMPONENT_DTYPES.get(ctype) if isinstance(ctype, int) else None
         if dtype is None:
             raise doc.error(Code.SCHEMA, f"{ptr}/componentType",
                             f"unknown componentType {acc.componentType!r}")
-        ncomp = TYPE_COMPONENTS.get(acc.type)  # type: ignore[arg-type]
+        ncomp = TYPE_COMPONENTS.get(acc.type) if isinstance(acc.type, str) else None
         if ncomp is None:
             raise doc.error(Code.SCHEMA, f"{ptr}/type", f"unknown type {acc.type!r}")
         if acc.type.startswith("MAT") and dtype.itemsize < 4:
@@ -167,7 +168,8 @@ class AccessorReader:
             raise doc.error(Code.SCHEMA, f"{sptr}/count", f"{n} sparse elements > count {count}")
         if sp.indices is None or sp.values is None:
             raise doc.error(Code.SCHEMA, sptr, "sparse needs indices and values")
-        itype = COMPONENT_DTYPES.get(sp.indices.componentType)  # type: ignore[arg-type]
+        ictype = sp.indices.componentType
+        itype = COMPONENT_DTYPES.get(ictype) if isinstance(ictype, int) else None
         if sp.indices.componentType not in INDEX_COMPONENT_TYPES or itype is None:
             raise doc.error(Code.ACCESSOR, f"{sptr}/indices/componentType",
                             "sparse indices must be UNSIGNED_BYTE/SHORT/INT")

@@ -80,6 +80,8 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
     if not isinstance(scene, int) or not 0 <= scene < len(scenes):
         raise doc.error(Code.REFERENCE, "/scene", f"scene {scene!r} does not exist")
     roots = scenes[scene].nodes or []
+    if not isinstance(roots, list):
+        raise doc.error(Code.SCHEMA, f"/scenes/{scene}/nodes", "must be an array")
     n_meshes = len(g.meshes or [])
 
     locals_ = _local_matrices(doc)
@@ -104,7 +106,10 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
             if not isinstance(node.mesh, int) or not 0 <= node.mesh < n_meshes:
                 raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
                                 f"mesh {node.mesh!r} does not exist")
-            inst = (node.extensions or {}).get(INSTANCING)
+            exts = node.extensions or {}
+            if not isinstance(exts, dict):
+                raise doc.error(Code.SCHEMA, f"/nodes/{index}/extensions", "must be an object")
+            inst = exts.get(INSTANCING)
             if inst is not None:
                 mats = world @ _instancing_matrices(doc, reader, index, inst)
                 copies += mats.shape[0]
@@ -125,6 +130,11 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
     if not np.all(np.isfinite(world_arr)):
         bad = int(node_arr[np.nonzero(~np.isfinite(world_arr).all(axis=(1, 2)))[0][0]])
         raise doc.error(Code.NON_FINITE, f"/nodes/{bad}", "world transform is not finite")
+    if world_arr.size and float(np.abs(world_arr).max()) > float(np.finfo(np.float32).max):
+        bad = int(node_arr[np.nonzero(np.abs(world_arr).max(axis=(1, 2))
+                                      > np.finfo(np.float32).max)[0][0]])
+        raise doc.error(Code.NON_FINITE, f"/nodes/{bad}", "world transform overflows float32, "
+                        "the precision the scene file stores")
     return (Placements(node_arr, mesh_arr, world_arr, scene),
             TraversalStats(int(visited.sum()), copies, scene))
 
