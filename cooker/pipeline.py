@@ -135,6 +135,12 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
                    else np.zeros(0, fmt.INDEX_DTYPE)).astype(fmt.INDEX_DTYPE)
         tables, cstats = compile_scene(meshes, np.asarray(mesh_base, dtype=np.int64), placements,
                                        materials, morton=options.order == "morton")
+        boxes = tables.instances
+        if not (np.isfinite(boxes["aabb_min"]).all() and np.isfinite(boxes["aabb_max"]).all()):
+            # Finite float32 positions under a finite transform can still land past float32's
+            # range; the runtime rejects a file with such a box, so the cook must not write it.
+            raise doc.error(Code.NON_FINITE, "/nodes", "a placed mesh's world bounds overflow "
+                            "float32, the precision the scene file stores")
 
     stats = {
         "ingest": dataclasses.asdict(ingest_stats),
