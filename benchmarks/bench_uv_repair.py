@@ -244,7 +244,7 @@ def run(out_dir: pathlib.Path, quick: bool) -> dict:
     meshes[synth_name] = [lumpy_sphere(synth_tris)]
     presets = list(QUICK_PRESETS if quick else PRESETS)
     atlas_meshes = dict(meshes)
-    if not quick:  # brute force on 100k triangles alone would take minutes: time two presets
+    if not quick:  # one xatlas run on the smooth 100k sphere takes ~1.5 min here: default only
         big = {synth_name: atlas_meshes.pop(synth_name)}
     result = {
         "quick": quick,
@@ -253,7 +253,7 @@ def run(out_dir: pathlib.Path, quick: bool) -> dict:
         "normals": bench_normals(meshes),
     }
     if not quick:
-        result["atlas"] += bench_atlas(big, ["default", "tight (pad 1, no bilinear)"])
+        result["atlas"] += bench_atlas(big, ["default"])
     (out_dir / "uv_repair.json").write_text(json.dumps(result, indent=2))
     plot(result, out_dir / "uv_repair.png")
     return result
