@@ -10,6 +10,7 @@ the whole module and any message it sends fails the test that caused it.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -400,13 +401,28 @@ def test_bad_index_is_rejected_before_any_build(device: Device, tmp_path: Path) 
 
 # --- the corpus, cooked ---------------------------------------------------------------------
 
+ENV_COOKED_DIR = "HIMALAYA_COOKED_DIR"
+"""A folder of files cooked elsewhere, named by `cooked_name`: used instead of cooking here."""
+
+
+def cooked_name(entry: dict) -> str:
+    return entry["path"].replace("/", "__") + ".hscene"
+
+
 def test_corpus_model_traces_like_its_source(device: Device, positive_entry: dict,
                                              tmp_path_factory: pytest.TempPathFactory) -> None:
-    from cooker.pipeline import CookOptions, cook
     from tests import gltf_reference as ref
 
-    out = tmp_path_factory.mktemp("cooked") / (Path(positive_entry["file"]).stem + ".hscene")
-    cook(positive_entry["file"], out, CookOptions())
+    precooked = os.environ.get(ENV_COOKED_DIR)
+    if precooked:  # a machine without the cooker's native dependencies (the GPU machine)
+        out = Path(precooked) / cooked_name(positive_entry)
+        if not out.is_file():
+            pytest.skip(f"no pre-cooked {out}")
+    else:
+        from cooker.pipeline import CookOptions, cook
+
+        out = tmp_path_factory.mktemp("cooked") / cooked_name(positive_entry)
+        cook(positive_entry["file"], out, CookOptions())
     scene = runtime.open(out)
     src = ref.world_triangles(ref.load(positive_entry["file"])).astype(np.float64)
     if len(src):
