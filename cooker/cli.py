@@ -18,6 +18,7 @@ from . import __version__
 from .errors import CookError
 from .gltf_io import Limits
 from .pipeline import CookOptions, cook
+from .prepare import PrepareOptions
 from .vertices import VertexOptions
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
@@ -41,17 +42,52 @@ def cli() -> None:
 @click.option("--tangent-method", type=click.Choice(["mikktspace", "fast"]),
               default="mikktspace", show_default=True,
               help="mikktspace: the reference algorithm; fast: per-vertex accumulation.")
+@click.option("--uv1", type=click.Choice(["source", "xatlas", "none"]), default="source",
+              show_default=True, help="Lightmap UVs: authored TEXCOORD_1 (or zeros), xatlas "
+              "for meshes lacking it, or zeros.")
+@click.option("--uv1-overwrite", is_flag=True, help="With --uv1 xatlas: unwrap every mesh.")
+@click.option("--atlas-resolution", type=click.IntRange(min=0), default=1024, show_default=True,
+              help="xatlas atlas size in texels (0: from --atlas-texels-per-unit).")
+@click.option("--atlas-padding", type=click.IntRange(min=0), default=2, show_default=True,
+              help="Texels between charts.")
+@click.option("--atlas-texels-per-unit", type=click.FloatRange(min=0), default=0.0,
+              show_default=True, help="Texel density (0: fit the resolution).")
+@click.option("--atlas-brute-force", is_flag=True, help="Slower, tighter chart packing.")
+@click.option("--atlas-max-chart-iterations", type=click.IntRange(min=1), default=1,
+              show_default=True, help="xatlas chart-growing iterations (more: fewer charts).")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Processes for xatlas.")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="xatlas result cache (default: $XDG_CACHE_HOME/himalaya/xatlas).")
+@click.option("--no-cache", is_flag=True, help="Do not read or write the xatlas cache.")
+@click.option("--repair", type=click.Choice(["none", "basic", "full"]), default="none",
+              show_default=True, help="pymeshlab clean-up per primitive.")
+@click.option("--normals", type=click.Choice(["source", "flat", "smooth"]), default="source",
+              show_default=True, help="source: authored, flat where missing (glTF); smooth: "
+              "angle-weighted where missing; flat: flat everywhere.")
 @click.option("--max-elements", type=click.IntRange(min=1), default=Limits.max_accessor_elements,
               show_default=True, help="Largest accessor count accepted.")
 @click.option("-v", "--verbose", is_flag=True, help="Print per-stage times and statistics.")
 @click.option("-q", "--quiet", is_flag=True, help="Print nothing on success.")
 def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_method: str,
-             max_elements: int, verbose: bool, quiet: bool) -> None:
+             uv1: str, uv1_overwrite: bool, atlas_resolution: int, atlas_padding: int,
+             atlas_texels_per_unit: float, atlas_brute_force: bool,
+             atlas_max_chart_iterations: int, jobs: int, cache_dir: Path | None, no_cache: bool,
+             repair: str, normals: str, max_elements: int, verbose: bool, quiet: bool) -> None:
     """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
+    from .uv_atlas import AtlasOptions, default_cache_dir
+
+    atlas = AtlasOptions(resolution=atlas_resolution, padding=atlas_padding,
+                         texels_per_unit=atlas_texels_per_unit, brute_force=atlas_brute_force,
+                         max_chart_iterations=atlas_max_chart_iterations)
+    prep = PrepareOptions(repair=repair, normals=normals, uv1=uv1,  # type: ignore[arg-type]
+                          uv1_overwrite=uv1_overwrite, atlas=atlas, jobs=jobs,
+                          cache_dir=None if no_cache else (cache_dir or default_cache_dir()))
     options = CookOptions(order=order,  # type: ignore[arg-type]
                           vertex=VertexOptions(tangents=tangents,  # type: ignore[arg-type]
                                                tangent_method=tangent_method),  # type: ignore
-                          limits=Limits(max_accessor_elements=max_elements))
+                          prepare=prep, limits=Limits(max_accessor_elements=max_elements),
+                          progress=not quiet)
     _, report = cook(source, output, options)
     for w in report.warnings:
         click.echo(f"warning: {source}: {w}", err=True)
@@ -61,9 +97,18 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
         for stage, seconds in report.timings.items():
             click.echo(f"  {stage:<10} {seconds * 1000:9.2f} ms")
         for stage, values in report.stats.items():
-            click.echo(f"  [{stage}] " + ", ".join(f"{k}={v}" for k, v in values.items()))
+            click.echo(f"  [{stage}] " + ", ".join(f"{k}={_brief(v)}" for k, v in values.items()))
     elif not quiet:
         click.echo(f"{output}: {report.file_bytes} bytes")
+
+
+def _brief(value: object) -> str:
+    """Counts print as they are; per-record lists (kept whole in the metadata) as their size."""
+    if isinstance(value, list):
+        return f"[{len(value)} records]"
+    if isinstance(value, dict) and any(isinstance(v, dict | list) for v in value.values()):
+        return f"{{{len(value)} entries}}"
+    return str(value)
 
 
 @cli.command("inspect")
@@ -82,6 +127,9 @@ def inspect_cmd(scene: Path, as_json: bool) -> None:
                 "skipped_primitives", "dropped_degenerate_triangles", "flat_normal_primitives"):
         click.echo(f"  {key:<30} {summary[key]}")
     click.echo(f"  {'tangents':<30} {summary['tangents']}")
+    for mesh, atlas in sorted(summary["atlases"].items(), key=lambda kv: int(kv[0])):
+        click.echo(f"  atlas of mesh {mesh:<16} {atlas['width']}x{atlas['height']}, "
+                   f"{atlas['charts']} charts, utilisation {atlas['utilisation']:.3f}")
 
 
 def inspect_summary(path: Path) -> dict[str, Any]:
@@ -116,6 +164,7 @@ def inspect_summary(path: Path) -> dict[str, Any]:
                 "flat_normal_primitives", 0)),
             "tangents": kinds,
             "order": s.metadata.get("options", {}).get("order"),
+            "atlases": stats.get("prepare", {}).get("atlases", {}),
         }
 
 

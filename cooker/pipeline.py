@@ -28,6 +28,7 @@ from .errors import Code
 from .gltf_io import Document, Limits, load
 from .ingest import SourcePrimitive, ingest
 from .order import triangle_order
+from .prepare import PrepareOptions, prepare, stats_dict
 from .scene_graph import traverse
 from .vertices import MaterialInfo, VertexOptions, VertexStats, build_vertices
 from .weld import compact_first_use, weld
@@ -44,12 +45,14 @@ class CookOptions:
     """morton: triangles within each mesh and TLAS instances along a Z-curve (BVH builders that
     follow input order, like lavapipe's, trace ~1000x faster); source: keep the glTF order."""
     vertex: VertexOptions = field(default_factory=VertexOptions)
+    prepare: PrepareOptions = field(default_factory=PrepareOptions)
     limits: Limits = field(default_factory=Limits)
+    progress: bool = False  # a progress bar for slow optional stages (xatlas)
 
     def canonical(self) -> dict[str, Any]:
         """The output-affecting options as plain JSON values (metadata and input hash)."""
         return {"order": self.order, "tangents": self.vertex.tangents,
-                "tangent_method": self.vertex.tangent_method}
+                "tangent_method": self.vertex.tangent_method, **self.prepare.canonical()}
 
 
 @dataclass
@@ -100,6 +103,9 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
     if traversal_stats.scene is None:
         warnings.append("the file has no scene: its meshes are cooked with zero instances")
 
+    with timer.stage("prepare"):
+        prepare_stats = prepare(source_meshes, options.prepare, progress=options.progress)
+
     materials, material_infos, default_material = _materials(doc, source_meshes)
     vstats = VertexStats()
     wstats = WeldStats()
@@ -148,6 +154,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         "vertices": {k: v for k, v in dataclasses.asdict(vstats).items() if k != "records"},
         "weld": dataclasses.asdict(wstats),
         "compile": dataclasses.asdict(cstats),
+        "prepare": stats_dict(prepare_stats),
         "materials": {"count": int(materials.shape[0]),
                       "default_material_added": default_material is not None},
     }
