@@ -336,15 +336,15 @@ def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
                        shape=(c, c)).tocsr()
     _, comp_all = connected_components(graph, directed=False)
     seeded = good_corner & ~gwa_corner
-    # Relabel components of seeded corners 0..n_comp-1 in order of their first corner, which is
-    # the reference's group creation order.
+    # Compact labels 0..n_comp-1 for components of seeded corners; the reference's creation
+    # order is each component's first corner (comp_seed), used by the GWA replay.
     comp_ids = comp_all[seeded]
-    uniq, first = np.unique(comp_ids, return_index=True)
-    rank = np.empty(uniq.size, dtype=np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(uniq.size)
+    used = np.zeros(int(comp_all.max(initial=-1)) + 1, dtype=bool)
+    used[comp_ids] = True
+    relabel = np.cumsum(used) - 1
     comp = np.full(c, -1, dtype=np.int64)
-    comp[seeded] = rank[np.searchsorted(uniq, comp_ids)]
-    n_comp = uniq.size
+    comp[seeded] = relabel[comp_ids]
+    n_comp = int(used.sum())
     seeded_idx = np.flatnonzero(seeded)
     comp_seed = np.full(n_comp, c, dtype=np.int64)
     np.minimum.at(comp_seed, comp[seeded_idx], seeded_idx)
@@ -361,7 +361,7 @@ def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
     else:
         group[seeded] = comp[seeded]
     assigned = group >= 0
-    n_groups = int(np.unique(group[assigned]).size) if assigned.any() else 0
+    n_groups = int(np.count_nonzero(np.bincount(group[assigned], minlength=1)))
     orient_out = np.zeros(c, dtype=bool)
     orient_out[assigned] = comp_orient[group[assigned]]
 

@@ -54,9 +54,10 @@ def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: 
 
     positions, normals (C, 3), uvs (C, 2), C = 3T, triangle t = rows 3t..3t+2 in source order.
     Pass the normals as decoded from the source, before any renormalisation: MikkTSpace (and
-    the baker, and the oracle) projects with the normal exactly as given, and renormalising
-    int8/int16 or slightly off-unit authored normals first moves tangents by up to ~0.2 deg
-    (CesiumMilkTruck, *_Quantized). The output is made orthogonal to the normalised normal.
+    the baker, and the oracle) projects with the normal exactly as given; renormalising
+    slightly off-unit authored or quantized normals first moved tangents by up to 0.26 deg
+    against the oracle (CesiumMilkTruck) and turns zero normals into NaN. The output is made
+    orthogonal to the normalised normal.
     """
     p = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
     n = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
@@ -65,6 +66,14 @@ def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: 
     if c % 3 or n.shape[0] != c or uv.shape[0] != c:
         raise ValueError(f"need 3*T corners with matching normals and uvs, got {c}, "
                          f"{n.shape[0]}, {uv.shape[0]}")
+    # Non-finite input is legal here (it falls back); keep numpy quiet about it.
+    with np.errstate(all="ignore"):
+        return _corner_tangents(p, n, uv, method)
+
+
+def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
+                     method: str) -> tuple[np.ndarray, TangentStats]:
+    c = p.shape[0]
     if method == "mikktspace":
         r = mikktspace.generate(p, n, uv)
         xyz = r.tangent.astype(np.float64)
@@ -74,10 +83,9 @@ def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: 
                      zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
                      ordered_groups=r.ordered_groups, split_corners=r.split_corners)
     elif method == "fast":
-        xyz, w, ok = lengyel_tangents(p, n, uv)
-        extra = dict(degenerate_triangles=0, zero_uv_area_triangles=0,
-                     groups=int(mikktspace.weld_ids(p, n, uv, float_equal=False).max(
-                         initial=-1)) + 1, ordered_groups=0, split_corners=0)
+        xyz, w, ok, n_vertices = lengyel_tangents(p, n, uv)
+        extra = dict(degenerate_triangles=0, zero_uv_area_triangles=0, groups=n_vertices,
+                     ordered_groups=0, split_corners=0)
     else:
         raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
 

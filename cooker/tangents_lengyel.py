@@ -7,8 +7,9 @@ share a welded vertex blend (they usually do not share one, since their uvs diff
 
 Input/output: unwelded corners, positions/normals (C, 3), uvs (C, 2) float32, C = 3T.
 `lengyel_tangents` returns (tangent (C, 3) float64 unit or zero, w (C,) float64 in {-1, +1},
-valid (C,) bool). Sign convention glTF's: bitangent = cross(normal, tangent) * w with glTF's
-top-left uv origin, which is the negated raw sign (as the oracle's).
+valid (C,) bool, number of welded vertices). Sign convention glTF's: bitangent =
+cross(normal, tangent) * w with glTF's top-left uv origin, which is the negated raw sign (as
+the oracle's).
 
 Invariants: corners are welded by the exact bit pattern of position + normal + uv; per welded
 vertex the sum of per-triangle tangents is made orthogonal to that vertex's normal and
@@ -64,4 +65,4 @@ def lengyel_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray
     t_out = np.where(valid[:, None], vt / np.where(valid, length, 1.0)[:, None], 0.0)
     handed = np.sum(np.cross(n, t_out) * vb, axis=1)
     w = np.where(handed < 0.0, 1.0, -1.0)  # raw sign negated: glTF's top-left uv origin
-    return t_out, w, valid
+    return t_out, w, valid, nv

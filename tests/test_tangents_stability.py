@@ -135,7 +135,7 @@ def test_closed_mesh_with_uv_seam(method):
     # Away from the poles the tangent follows +u, i.e. the direction of increasing longitude.
     band = np.abs(p[:, 2]) < 0.9
     east = np.stack([-p[:, 1], p[:, 0], np.zeros(len(p))], 1)
-    east /= np.linalg.norm(east, axis=1, keepdims=True)
+    east /= np.maximum(np.linalg.norm(east, axis=1, keepdims=True), 1e-12)
     assert np.sum(tan[band, :3] * east[band], axis=1).min() > 0.9
 
 
