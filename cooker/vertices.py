@@ -93,12 +93,15 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
             normals = normals[corners]
             tangents = None if tangents is None else tangents[corners]
         tri = np.arange(corners.shape[0], dtype=np.int64).reshape(-1, 3)
+    # MikkTSpace projects onto the normals as the file stores them (so did the baker of the
+    # normal map): it gets the decoded normals; the vertex stores the normalised ones.
+    decoded_normals = normals
     normals = _unit_normals(normals, stats)
 
     if generate:
         from .tangents import corner_tangents_with_stats
 
-        out_tangents, tstats = corner_tangents_with_stats(positions, normals, tangent_uv,
+        out_tangents, tstats = corner_tangents_with_stats(positions, decoded_normals, tangent_uv,
                                                           method=options.tangent_method)
         stats.generated_tangent_primitives += 1
         stats.tangent_fallback_corners += int(tstats.fallback_corners)

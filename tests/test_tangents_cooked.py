@@ -29,10 +29,10 @@ from tests.test_tangent_oracle import (
     compare_primitive,
 )
 
-CASES = [p for p in _oracle_files() if "Quantized" not in p.parts[-2]]
+CASES = _oracle_files()
 
 
-@pytest.mark.parametrize("npz", CASES, ids=lambda p: p.stem)
+@pytest.mark.parametrize("npz", CASES, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_cooked_vertices_carry_the_reference_tangent_of_each_corner(npz: Path,
                                                                      tmp_path: Path) -> None:
     model = _model_path(npz)
@@ -68,7 +68,7 @@ def test_cooked_vertices_carry_the_reference_tangent_of_each_corner(npz: Path,
         assert np.isfinite(t).all() and set(np.unique(t[:, 3])) <= {-1.0, 1.0}
     ang = np.concatenate(angles)
     p999 = float(np.percentile(ang, 99.9)) if ang.size else 0.0
-    print(f"\n{npz.stem}: cooked corners {ang.size}, p99.9 {p999:.2e} deg, "
+    print(f"\n{npz.parent.name}: cooked corners {ang.size}, p99.9 {p999:.2e} deg, "
           f"max {ang.max(initial=0):.2e} deg, sign mismatches {mismatched}")
     assert mismatched == 0
     assert p999 <= P999_MAX_DEG
