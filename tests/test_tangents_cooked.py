@@ -29,7 +29,8 @@ from tests.test_tangent_oracle import (
     compare_primitive,
 )
 
-CASES = _oracle_files()
+# Oracle files of models with no POSITION+NORMAL+TEXCOORD_0 primitive hold no key: nothing to cook.
+CASES = [p for p in _oracle_files() if _primitive_keys(np.load(p))]
 
 
 @pytest.mark.parametrize("npz", CASES, ids=lambda p: f"{p.parent.name}/{p.stem}")
@@ -39,8 +40,6 @@ def test_cooked_vertices_carry_the_reference_tangent_of_each_corner(npz: Path,
     assert model is not None
     data = np.load(npz)
     keys = _primitive_keys(data)
-    if not keys:
-        pytest.skip("no primitive with POSITION, NORMAL and TEXCOORD_0")
     out = tmp_path / "out.hscene"
     cook(model, out, CookOptions(order="source", vertex=VertexOptions(tangents="always")))
     scene = runtime.open(out)
