@@ -46,6 +46,7 @@ CODES: dict[str, tuple[Severity, str]] = {
        for c in Code},
     # Source checks beyond what the cooker refuses.
     "E_INTERNAL": (_E, "the cooker failed with an unexpected exception (a cooker bug)"),
+    "E_MIN_MAX": (_E, "an accessor's declared min/max differ from its data (invalid glTF)"),
     "W_NON_UNIT_NORMAL": (_W, "NORMAL vectors whose length is not 1 (the cooker renormalises)"),
     "W_TANGENT_W": (_W, "TANGENT.w not exactly +1 or -1 (the cooker snaps it to its sign)"),
     "W_DEGENERATE_INDEX": (_W, "triangles that repeat a vertex index (the cooker drops them)"),

@@ -205,7 +205,7 @@ def validate_source(path: Path, config: ValidateConfig) -> Findings:
     except CookError as exc:
         out.add_error(exc)
     except Exception as exc:  # a cooker bug must not crash a CI run
-        out.add("E_INTERNAL", "", f"{type(exc).__name__}: {exc}")
+        out.add("E_INTERNAL", "", _internal(exc))
     if config.cook and not out.has_errors():
         from .pipeline import CookOptions, cook
 
@@ -214,8 +214,17 @@ def validate_source(path: Path, config: ValidateConfig) -> Findings:
         except CookError as exc:
             out.add_error(exc)
         except Exception as exc:
-            out.add("E_INTERNAL", "", f"cook failed: {type(exc).__name__}: {exc}")
+            out.add("E_INTERNAL", "", "cook: " + _internal(exc))
     return out
+
+
+def _internal(exc: BaseException) -> str:
+    """Type, message and innermost frame: enough for a bug report without a traceback."""
+    import traceback
+
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
 
 
 def _raw_json(doc: Document) -> dict[str, Any]:
@@ -234,10 +243,12 @@ def _validate_document(doc: Document, config: ValidateConfig, out: Findings) -> 
     reader = AccessorReader(doc)
     for i in range(len(doc.gltf.accessors or [])):
         try:
-            reader.raw(i, f"/accessors/{i}")
+            raw = reader.raw(i, f"/accessors/{i}")
         except CookError as exc:
             if exc.code != Code.ACCESSOR:  # type rules apply only where geometry uses them
                 out.add_error(exc)
+            continue
+        _check_bounds(obj["accessors"][i], raw, f"/accessors/{i}", out)
     prims = _read_primitives(doc, reader, out)
     for src in prims:
         _check_primitive(doc, reader, src, out)
@@ -248,6 +259,26 @@ def _validate_document(doc: Document, config: ValidateConfig, out: Findings) -> 
         placements = None
     _check_usage(doc, obj, placements, out)
     _check_groups(doc, prims, placements, out)
+
+
+def _check_bounds(acc: dict[str, Any], raw: np.ndarray, ptr: str, out: Findings) -> None:
+    """Declared min/max must equal the data's (in the accessor's own component type, sparse
+    values included): glTF requires it and renderers cull and quantize by these bounds."""
+    data = raw.astype(np.float64)
+    for key, actual in (("min", data.min(axis=0)), ("max", data.max(axis=0))):
+        declared = acc.get(key)
+        if declared is None:
+            continue
+        if not isinstance(declared, list) or len(declared) != raw.shape[1] or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in declared):
+            out.add(Code.SCHEMA.value, f"{ptr}/{key}", f"must be {raw.shape[1]} numbers")
+            continue
+        want = np.asarray(declared, dtype=np.float64).astype(raw.dtype).astype(np.float64)
+        bad = want != actual
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            out.add("E_MIN_MAX", f"{ptr}/{key}", f"declared {key} {declared[k]!r} of component "
+                    f"{k} != the data's {actual[k]!r}", count=int(bad.sum()))
 
 
 def _check_extensions(obj: dict[str, Any], out: Findings) -> None:
@@ -411,25 +442,27 @@ def _check_usage(doc: Document, obj: dict[str, Any], placements: Placements | No
             out.add("I_MIRRORED_INSTANCE", f"/meshes/{m}", "placed with a negative "
                     "determinant: its TLAS instances flip facing", count=int(sel.sum()),
                     locations=[f"/nodes/{n}" for n in placements.node[sel][:out.max_locations]])
-    used: set[object] = set()
+    refs: list[object] = []  # raw JSON values: may be any type until filtered
     for mesh in obj.get("meshes", []):
         for prim in mesh.get("primitives", []):
-            used.update(prim.get("attributes", {}).values())
-            used.add(prim.get("indices"))
-            for target in prim.get("targets", []) if isinstance(prim.get("targets"), list) \
-                    else []:
+            refs += list(prim.get("attributes", {}).values()) + [prim.get("indices")]
+            targets = prim.get("targets")
+            for target in targets if isinstance(targets, list) else []:
                 if isinstance(target, dict):
-                    used.update(target.values())
+                    refs += list(target.values())
     for skin in obj.get("skins", []):
-        used.add(skin.get("inverseBindMatrices"))
+        refs.append(skin.get("inverseBindMatrices"))
     for anim in obj.get("animations", []):
-        for s in anim.get("samplers", []) if isinstance(anim.get("samplers"), list) else []:
+        samplers = anim.get("samplers")
+        for s in samplers if isinstance(samplers, list) else []:
             if isinstance(s, dict):
-                used.update((s.get("input"), s.get("output")))
+                refs += [s.get("input"), s.get("output")]
     for node in obj.get("nodes", []):
-        inst = (node.get("extensions") or {}).get(INSTANCING)
+        exts = node.get("extensions")
+        inst = exts.get(INSTANCING) if isinstance(exts, dict) else None
         if isinstance(inst, dict) and isinstance(inst.get("attributes"), dict):
-            used.update(inst["attributes"].values())
+            refs += list(inst["attributes"].values())
+    used = {u for u in refs if isinstance(u, int) and not isinstance(u, bool)}
     unused = [i for i in range(len(obj.get("accessors", []))) if i not in used]
     if unused:
         out.add("I_UNUSED_ACCESSOR", "/accessors", f"{len(unused)} accessors are not "
