@@ -187,6 +187,7 @@ def test_device_error_names_the_missing_extension(monkeypatch: pytest.MonkeyPatc
 
 
 def test_unknown_preference_and_env_override(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("HIMALAYA_DEVICE", raising=False)  # the suite may run with it set
     with pytest.raises(DeviceError, match="unknown device preference"):
         Device(prefer="tpu")
     monkeypatch.setenv("HIMALAYA_DEVICE", "quantum")
