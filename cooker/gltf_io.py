@@ -58,7 +58,7 @@ class Limits:
     max_file_bytes: int = 4 << 30
     max_buffer_bytes: int = 4 << 30
     max_data_uri_bytes: int = 512 << 20
-    max_accessor_elements: int = 1 << 28
+    max_accessor_elements: int = 1 << 26  # 1 GiB of VEC4 floats; --max-elements raises it
     max_nodes: int = 1 << 22
 
 

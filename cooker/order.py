@@ -33,9 +33,12 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
     if p.shape[0] == 0:
         return np.zeros(0, dtype=np.uint64)
     lo, hi = p.min(axis=0), p.max(axis=0)
-    extent = hi - lo
-    scale = np.where(extent > 0, ((1 << BITS) - 1) / np.where(extent > 0, extent, 1.0), 0.0)
-    q = np.clip(np.floor((p - lo) * scale), 0, (1 << BITS) - 1).astype(np.uint64)
+    with np.errstate(over="ignore", invalid="ignore"):  # float32-range extents can overflow
+        extent = hi - lo
+        finite = np.isfinite(extent) & (extent > 0)
+        scale = np.where(finite, ((1 << BITS) - 1) / np.where(finite, extent, 1.0), 0.0)
+        q = np.nan_to_num(np.floor((p - lo) * scale), nan=0.0, posinf=0.0, neginf=0.0)
+    q = np.clip(q, 0, (1 << BITS) - 1).astype(np.uint64)
     return (_spread_bits(q[:, 0]) << np.uint64(2)) | (_spread_bits(q[:, 1]) << np.uint64(1)) \
         | _spread_bits(q[:, 2])
 

@@ -148,7 +148,7 @@ def test_buffer_byte_length_over_the_limit_is_refused_before_reading(tmp_path: P
 def test_declared_sizes_larger_than_the_data_are_refused(tmp_path: Path) -> None:
     g, data = quad_gltf()
     for acc in g["accessors"][:2]:
-        acc["count"] = 1 << 27  # under the element limit, far over the view
+        acc["count"] = 1 << 25  # under the element limit, far over the view
     (tmp_path / "quad.bin").write_bytes(data)
     path = tmp_path / "count.gltf"
     path.write_text(json.dumps(g))
