@@ -35,6 +35,9 @@ bench: venv system-deps
 fuzz: venv
 	$(PY) -m tests.fuzz_cli --cases 100000
 
+shaders: venv
+	$(PY) -m runtime.rt_pipeline
+
 lint: venv
 	$(VENV)/bin/ruff check cooker runtime tests samples benchmarks
 
