@@ -14,6 +14,9 @@ Invariants:
   NVIDIA: resizable BAR), else in host memory with a staging copy into device-local memory.
   Buffers the host reads back prefer HOST_CACHED memory (reads of write-combined memory crawl).
 * Every command buffer is submitted and waited for before its resources are freed.
+* Transient buffers (build scratch, the build storage compaction empties) belong to the Device,
+  not to a scene: a load reuses them only after the previous load's submissions were waited for,
+  and `release_transient` / `close` free them. A scene that keeps one takes it out of the pool.
 * With ``validation=True`` (or HIMALAYA_VALIDATION=1) the Khronos validation layer is enabled and
   every warning or error message it sends is kept in `Device.messages`.
 """
@@ -131,6 +134,11 @@ class Device:
         self._scenes: list[GpuScene] = []
         self._pipeline: Any = None
         self.timings: dict[str, float] = {}
+        self.counters: dict[str, float] = {"alloc_s": 0.0, "allocs": 0, "alloc_bytes": 0,
+                                           "free_s": 0.0, "frees": 0}
+        """Cumulative buffer allocation / free wall time and counts: a load's stats report its
+        share, because on NVIDIA allocating hundreds of MiB costs as much as a BLAS build."""
+        self._transient: dict[str, tuple[int, Buffer]] = {}
         t0 = time.perf_counter()
         self._create_instance(validation)
         self.timings["instance_s"] = time.perf_counter() - t0
@@ -325,6 +333,7 @@ class Device:
         can map it, for inputs the GPU reads many times), "read" (mapped, host-cached preferred,
         for results) or "staging" (mapped host memory).
         """
+        t_alloc = time.perf_counter()
         size = max(int(size), 16)
         keep: list[Any] = []
         if device_address:
@@ -364,7 +373,42 @@ class Device:
             vk.check(vk.lib.vkMapMemory(self.device, buf.memory, 0, size, 0, ptr), "vkMapMemory")
             buf.mapped = vk.ffi.buffer(ptr[0], size)
             buf.pointer = vk.ffi.cast("char *", ptr[0])
+        c = self.counters
+        c["alloc_s"] += time.perf_counter() - t_alloc
+        c["allocs"] += 1
+        c["alloc_bytes"] += size
         return buf
+
+    def transient_buffer(self, role: str, size: int, usage: int) -> Buffer:
+        """A device-local buffer of at least `size` bytes for `role`, kept for the next load.
+
+        Why: build scratch and the storage that compaction copies out of are dead after a load,
+        and allocating then freeing them per load (hundreds of MiB on NVIDIA) cost more wall time
+        than the build itself. The caller must have waited for every earlier submission that used
+        the buffer (`submit` always waits) and must barrier GPU-side reuse.
+        """
+        size = max(int(size), 16)
+        held = self._transient.get(role)
+        if held is not None:
+            held_usage, buf = held
+            if held_usage == usage and buf.size >= size:
+                return buf
+            del self._transient[role]
+            self.destroy_buffer(buf)
+        buf = self.create_buffer(size, usage)
+        self._transient[role] = (usage, buf)
+        return buf
+
+    def take_transient(self, role: str) -> Buffer:
+        """Remove `role`'s buffer from the pool: its contents now belong to a scene."""
+        return self._transient.pop(role)[1]
+
+    def release_transient(self) -> None:
+        """Free every pooled buffer (the next load allocates afresh)."""
+        vk.lib.vkDeviceWaitIdle(self.device)
+        for _, buf in self._transient.values():
+            self.destroy_buffer(buf)
+        self._transient.clear()
 
     def _pick_memory(self, type_bits: int, host: str, size: int) -> tuple[int, int]:
         dl = vk.VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT
@@ -387,12 +431,15 @@ class Device:
     def destroy_buffer(self, buf: Buffer | None) -> None:
         if buf is None or buf.handle is None:
             return
+        t_free = time.perf_counter()
         if buf.mapped is not None:
             vk.lib.vkUnmapMemory(self.device, buf.memory)
             buf.mapped = buf.pointer = None
         vk.lib.vkDestroyBuffer(self.device, buf.handle, vk.ffi.NULL)
         vk.lib.vkFreeMemory(self.device, buf.memory, vk.ffi.NULL)
         buf.handle = None
+        self.counters["free_s"] += time.perf_counter() - t_free
+        self.counters["frees"] += 1
 
     # --- commands ---------------------------------------------------------------------------
     def submit(self, record: Callable[[Any], None]) -> float:
@@ -431,7 +478,8 @@ class Device:
 
         Options (see `runtime.accel.BuildOptions`): ``fast_build`` (PREFER_FAST_BUILD instead of
         PREFER_FAST_TRACE), ``compact`` (default True), ``scratch_budget`` (bytes, default
-        256 MiB).
+        256 MiB), ``upload`` ("auto": file reads for a scene from `runtime.open`; "mapping":
+        copy from its views), ``upload_threads`` (0: a few per core).
         """
         from . import accel
 
@@ -456,6 +504,7 @@ class Device:
         vk.lib.vkDeviceWaitIdle(self.device)
         for s in self._scenes:
             s.close()
+        self.release_transient()
         if self._pipeline is not None:
             self._pipeline.close()
         vk.lib.vkDestroyFence(self.device, self.fence, vk.ffi.NULL)

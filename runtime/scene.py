@@ -79,6 +79,10 @@ class Scene:
         self._buffer = buffer
         self.header = header
         self.sections = sections
+        self.verified: tuple[int, int, int, int] | None = None
+        """(st_dev, st_ino, st_size, st_mtime_ns) of the file whose mapped views `runtime.open`
+        checked, so a loader may skip re-checking them and read the bytes from that file; None
+        for a Scene built any other way."""
         self.vertices = views[fmt.SectionKind.VERTICES]
         self.indices = views[fmt.SectionKind.INDICES]
         self.meshes = views[fmt.SectionKind.MESHES]
@@ -161,14 +165,17 @@ def open(path: str | os.PathLike[str], *, verify_checksums: bool = True) -> Scen
     path = Path(path)
     try:
         with path.open("rb") as f:
-            size = os.fstat(f.fileno()).st_size
+            st = os.fstat(f.fileno())
+            size = st.st_size
             if size < fmt.HEADER_DTYPE.itemsize:
                 raise SceneFormatError(path, f"file is {size} bytes, shorter than the header")
             buf: mmap.mmap | bytes = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
     except OSError as exc:
         raise SceneFormatError(path, f"cannot read: {exc.strerror or exc}") from None
     header, sections, views = _parse(path, buf, size, verify_checksums)
-    return Scene(path, buf, header, sections, views)
+    scene = Scene(path, buf, header, sections, views)
+    scene.verified = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    return scene
 
 
 def _parse(path: Path, buf: mmap.mmap | bytes, size: int, verify: bool

@@ -400,6 +400,94 @@ def test_bad_index_is_rejected_before_any_build(device: Device, tmp_path: Path) 
         device.load(fake)
 
 
+# --- what a load trusts from runtime.open, where it reads, what it keeps ---------------------
+
+def _trace_mixed(gpu: Any, scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    tris, _ = _world_triangles(scene)
+    lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+    o, d = camera_rays(lo, hi, views=3, res=16)
+    return o, d, gpu.trace(o, d)
+
+
+def test_opened_scene_is_read_from_its_file_without_revalidation(device: Device,
+                                                                 tmp_path: Path) -> None:
+    """A scene from runtime.open gets only the device-limit checks and its bytes come from the
+    file; the mapping path and a fully re-validated load trace identically."""
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "opened", tables)
+    gpu = device.load(scene)
+    assert gpu.stats["validated"] == "limits" and gpu.stats["upload_source"] == "file"
+    o, d, ref = _trace_mixed(gpu, scene)
+    t_ref, _ = brute_force(_world_triangles(scene)[0], o, d)
+    assert np.array_equal(ref["hit"], np.isfinite(t_ref)) and ref["hit"].any()
+    mapped = device.load(scene, upload="mapping")
+    assert mapped.stats["upload_source"] == "mapping"
+    unverified = runtime.open(scene.path)
+    unverified.verified = None
+    full = device.load(unverified)
+    assert full.stats["validated"] == "full" and full.stats["upload_source"] == "arrays"
+    for g in (mapped, full):
+        r = g.trace(o, d)
+        assert np.array_equal(r["hit"], ref["hit"])
+        assert np.array_equal(r["t"], ref["t"]) and np.array_equal(r["primitive"],
+                                                                   ref["primitive"])
+        g.close()
+    gpu.close()
+    with pytest.raises(ValueError, match="upload"):
+        device.load(scene, upload="mmap")
+
+
+def test_replaced_view_voids_the_open_check(device: Device, tmp_path: Path) -> None:
+    """Assigning a new (bad) array to an opened Scene sends it through the full validation,
+    which rejects it before any build: the verified flag alone is not trusted."""
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "replaced", tables)
+    assert accel.verified_file(scene) is not None
+    idx = np.array(scene.indices)
+    idx[5] = 10_000
+    scene.indices = idx
+    assert accel.verified_file(scene) is None
+    with pytest.raises(runtime.SceneFormatError, match="outside its mesh"):
+        device.load(scene)
+
+
+def test_file_replaced_after_open_uploads_the_checked_bytes(device: Device,
+                                                            tmp_path: Path) -> None:
+    """A cook that renames a new file over an opened one: the load copies the bytes the open
+    checked (from the mapping), not the new file's."""
+    first = syn.scene_tables([[syn.grid_mesh(3, z=0.0)]], [syn.Placement(0)])
+    second = syn.scene_tables([[syn.grid_mesh(3, z=-0.5)]], [syn.Placement(0)])
+    scene = _write(tmp_path, "swap", first)
+    other = tmp_path / "other.hscene"
+    write_scene(other, second, flags=0, input_hash=bytes(32))
+    os.replace(other, scene.path)
+    gpu = device.load(scene)
+    assert gpu.stats["upload_source"] == "mapping"
+    r = gpu.trace(np.array([[0.1, 0.1, 1.0]], np.float32), np.array([[0, 0, -1.0]], np.float32))
+    assert r["hit"][0]
+    np.testing.assert_allclose(r["t"], [1.0], atol=1e-6)  # the z=0 grid of the opened file
+    gpu.close()
+
+
+def test_loads_reuse_the_pooled_scratch_and_build_storage(device: Device,
+                                                          tmp_path: Path) -> None:
+    """A second identical load allocates the scratch (and, with COMPACT copies, the build
+    storage) no more, and traces the same."""
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "pool", tables)
+    for opts in ({}, {"compact_below": 2.0}):
+        device.release_transient()
+        first = device.load(scene, **opts)
+        second = device.load(scene, **opts)
+        saved = 2 if first.stats["compacted"] else 1  # uncompacted BLASes keep their storage
+        assert second.stats["allocs"] == first.stats["allocs"] - saved, opts
+        o, d, r1 = _trace_mixed(first, scene)
+        r2 = second.trace(o, d)
+        assert np.array_equal(r1["hit"], r2["hit"]) and np.array_equal(r1["t"], r2["t"])
+        first.close()
+        second.close()
+
+
 # --- the corpus, cooked ---------------------------------------------------------------------
 
 ENV_COOKED_DIR = "HIMALAYA_COOKED_DIR"
