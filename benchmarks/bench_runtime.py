@@ -2,11 +2,15 @@
 
 Measured on whatever `runtime.Device()` picks (HIMALAYA_DEVICE=lavapipe|gpu overrides):
 
-* upload GiB/s: vertex + index bytes over the upload phase (mmap -> mapped buffer memcpy);
+* upload GiB/s: vertex + index bytes over the host copy's own span (preadv from the file into
+  mapped buffer memory on worker threads; also the copy out of the mapping, 1 and N threads);
 * BLAS M triangles/s: triangles over the one batched build submission (submit to fence);
 * TLAS M instances/s: instances over the TLAS build submission, plus the host patch time;
 * trace M rays/s: one dispatch of a camera's rays (submit to fence), and the whole `trace` call;
-* load / raw build: the whole `device.load` over the two build submissions (goal <= 1.25);
+* load / raw build: the whole `device.load` over the two build submissions (goal <= 1.25), warm
+  (the device's pooled scratch/build storage reused), cold (pool released first) and
+  "before-like" (full re-validation and a one-thread copy out of the mapping, as loads did
+  before they trusted `runtime.open` and read the file);
 * build time vs trace time vs memory for fast-trace, fast-build and compacted builds (chart).
 
 The scenes are synthetic and spatially ordered (grid patches, instances in row order), as the
@@ -90,11 +94,27 @@ def _load_and_trace(device: Any, scene: Any, rays: tuple[np.ndarray, np.ndarray]
         "trace_wall_s": trace_wall,
         "trace_mrays_per_s": len(rays[0]) / trace_gpu / 1e6,
         "trace_call_mrays_per_s": len(rays[0]) / trace_wall / 1e6,
-        "upload_gib_per_s": (st["vertex_bytes"] + st["index_bytes"]) / max(t["upload_s"], 1e-9)
-        / 2**30,
+        "upload_gib_per_s": st["upload_gib_per_s"],
+        "upload_source": st["upload_source"],
         "blas_mtris_per_s": st["triangles"] / max(t["blas_build_s"], 1e-9) / 1e6,
         "load_over_raw_build": t["total_s"] / max(t["raw_build_s"], 1e-9),
     }
+
+
+def _upload_modes(device: Any, scene: Any) -> dict:
+    """The host copy alone, by source and thread count (loads without tracing)."""
+    out = {}
+    for upload in ("auto", "mapping"):
+        for threads in (1, 0):
+            gpu = device.load(scene, upload=upload, upload_threads=threads)
+            st = gpu.stats
+            out[f"{st['upload_source']}_{st['upload_threads']}t"] = {
+                "upload_gib_per_s": st["upload_gib_per_s"],
+                "upload_copy_s": st["times"]["upload_copy_s"],
+                "upload_wait_s": st["times"]["upload_wait_s"],
+                "total_s": st["times"]["total_s"]}
+            gpu.close()
+    return out
 
 
 def run(out_dir: Path, quick: bool) -> dict:
@@ -126,6 +146,14 @@ def run(out_dir: Path, quick: bool) -> dict:
         }
         result["variants"] = {name: _load_and_trace(device, terrain, rays, **opts)
                               for name, opts in variants.items()}
+        device.release_transient()
+        result["variants"]["default_cold"] = _load_and_trace(device, terrain, rays)
+        legacy = runtime.open(terrain_path, verify_checksums=False)
+        legacy.verified = None  # as if not from runtime.open: the full validation runs
+        result["variants"]["before_like"] = _load_and_trace(device, legacy, rays,
+                                                            upload="mapping", upload_threads=1)
+        legacy.close()
+        result["upload_modes"] = _upload_modes(device, terrain)
         small = _load_and_trace(device, terrain, rays, compact=True, scratch_budget=8 << 20)
         result["batched_8mib_scratch"] = {"batches": small["stats"]["batches"],
                                           "blas_mtris_per_s": small["blas_mtris_per_s"]}
@@ -153,6 +181,14 @@ def run(out_dir: Path, quick: bool) -> dict:
         "tlas_minstances_per_s": result["tlas"]["minstances_per_s"],
         "trace_mrays_per_s": main["trace_mrays_per_s"],
         "load_over_raw_build": main["load_over_raw_build"],
+        "load_over_raw_build_cold": result["variants"]["default_cold"]["load_over_raw_build"],
+        "load_over_raw_build_before_like":
+            result["variants"]["before_like"]["load_over_raw_build"],
+        "upload_source": main["upload_source"],
+        "load_ms": main["stats"]["times"]["total_s"] * 1e3,
+        "raw_build_ms": main["stats"]["times"]["raw_build_s"] * 1e3,
+        "upload_modes_gib_per_s": {k: v["upload_gib_per_s"]
+                                   for k, v in result["upload_modes"].items()},
         "compaction_saved_fraction": 1 - forced["stats"]["blas_bytes"]
         / forced["stats"]["blas_bytes_uncompacted"],
         "default_compaction_skipped": main["stats"]["compaction_skipped"],
@@ -169,18 +205,21 @@ def _chart(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = list(result["variants"])
+    names = ["fast_trace", "fast_build", "compacted", "default"]
+    loads = ["default", "default_cold", "before_like"]
     v = result["variants"]
     panels = [
-        ("BLAS build (ms)", [v[k]["stats"]["times"]["blas_build_s"] * 1e3 for k in names]),
-        ("compaction copy (ms)", [v[k]["stats"]["times"]["compaction_copy_s"] * 1e3
-                                  for k in names]),
-        ("trace (ms)", [v[k]["trace_gpu_s"] * 1e3 for k in names]),
-        ("BLAS memory (MiB)", [v[k]["stats"]["blas_bytes"] / 2**20 for k in names]),
+        ("BLAS build (ms)", names, [v[k]["stats"]["times"]["blas_build_s"] * 1e3
+                                    for k in names]),
+        ("compaction copy (ms)", names, [v[k]["stats"]["times"]["compaction_copy_s"] * 1e3
+                                         for k in names]),
+        ("trace (ms)", names, [v[k]["trace_gpu_s"] * 1e3 for k in names]),
+        ("BLAS memory (MiB)", names, [v[k]["stats"]["blas_bytes"] / 2**20 for k in names]),
+        ("device.load (ms)", loads, [v[k]["stats"]["times"]["total_s"] * 1e3 for k in loads]),
     ]
-    fig, axes = plt.subplots(1, len(panels), figsize=(14, 3.8))
-    for ax, (title, values) in zip(axes, panels, strict=True):
-        ax.bar(names, values, color=["#4c72b0", "#dd8452", "#55a868", "#8172b3"][:len(names)])
+    fig, axes = plt.subplots(1, len(panels), figsize=(17, 3.8))
+    for ax, (title, labels, values) in zip(axes, panels, strict=True):
+        ax.bar(labels, values, color=["#4c72b0", "#dd8452", "#55a868", "#8172b3"][:len(labels)])
         ax.set_title(title)
         ax.tick_params(axis="x", rotation=20)
         for i, val in enumerate(values):
