@@ -263,22 +263,29 @@ UPLOAD_CHUNK = 8 << 20
 worker gets several tasks of a 100 MiB section."""
 
 
-def _pread_exact(fd: int, offset: int, dst: np.ndarray) -> tuple[float, float]:
+def _pread_exact(fd: int, offset: int, dst: np.ndarray, fallback: np.ndarray
+                 ) -> tuple[float, float, bool]:
+    """Read `len(dst)` file bytes at `offset` into `dst`; if the kernel refuses (a sandbox may
+    not read into a device mapping), copy the same checked bytes from `fallback` instead."""
     t0 = time.perf_counter()
     view = memoryview(dst)
     done = 0
-    while done < len(view):
-        n = os.preadv(fd, [view[done:]], offset + done)
-        if n <= 0:
-            raise OSError(f"scene file ended {len(view) - done} bytes early at {offset + done}")
-        done += n
-    return t0, time.perf_counter()
+    try:
+        while done < len(view):
+            n = os.preadv(fd, [view[done:]], offset + done)
+            if n <= 0:
+                raise OSError(f"file ended {len(view) - done} bytes early at {offset + done}")
+            done += n
+    except OSError:
+        np.copyto(dst, fallback)
+        return t0, time.perf_counter(), True
+    return t0, time.perf_counter(), False
 
 
-def _copy_span(src: np.ndarray, dst: np.ndarray) -> tuple[float, float]:
+def _copy_span(src: np.ndarray, dst: np.ndarray) -> tuple[float, float, bool]:
     t0 = time.perf_counter()
     np.copyto(dst, src)  # releases the GIL for a plain byte copy
-    return t0, time.perf_counter()
+    return t0, time.perf_counter(), False
 
 
 class _Uploader:
@@ -293,13 +300,17 @@ class _Uploader:
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="himalaya-upload")
         self._tasks: dict[str, list[Future]] = {}
         self.threads = threads
+        self.fallbacks = 0
+        """Read tasks that copied from the mapping because the file read failed."""
 
-    def read(self, group: str, fd: int, offset: int, dst: np.ndarray) -> None:
-        """File bytes [offset, offset + len(dst)) into the uint8 array `dst`."""
+    def read(self, group: str, fd: int, offset: int, dst: np.ndarray,
+             fallback: np.ndarray) -> None:
+        """File bytes [offset, offset + len(dst)) into the uint8 array `dst` (`fallback`: the
+        same bytes, checked, in the mapping)."""
         for a in range(0, len(dst), UPLOAD_CHUNK):
             b = min(a + UPLOAD_CHUNK, len(dst))
             self._tasks.setdefault(group, []).append(
-                self._pool.submit(_pread_exact, fd, offset + a, dst[a:b]))
+                self._pool.submit(_pread_exact, fd, offset + a, dst[a:b], fallback[a:b]))
 
     def copy(self, group: str, src: np.ndarray, dst: np.ndarray) -> None:
         for a in range(0, len(dst), UPLOAD_CHUNK):
@@ -311,7 +322,8 @@ class _Uploader:
         """Block until `group` is done (re-raising a worker's error); returns the seconds from
         its first task's start to its last one's end: the copy's own duration."""
         spans = [f.result() for f in self._tasks.pop(group, [])]
-        return max(e for _, e in spans) - min(s for s, _ in spans) if spans else 0.0
+        self.fallbacks += sum(fell for _, _, fell in spans)
+        return max(e for _, e, _ in spans) - min(s for s, _, _ in spans) if spans else 0.0
 
     def close(self) -> None:
         """Cancel what has not started, wait for what has: nothing writes into freed memory."""
@@ -339,7 +351,7 @@ class _Source:
             if nbytes != len(dst):
                 raise RuntimeError(f"section {kind.name}: {nbytes} bytes for a {len(dst)}-byte "
                                    "buffer")
-            uploader.read(group, self.fd, offset, dst)
+            uploader.read(group, self.fd, offset, dst, view.view(np.uint8))
             return
         src = np.ascontiguousarray(view, dtype=fmt.SECTION_DTYPES[kind]).reshape(-1)
         if self.kind == "mapping":
@@ -843,6 +855,7 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
         "validated": "limits" if ident is not None else "full",
         "upload_source": source.kind,
         "upload_threads": uploader.threads,
+        "upload_read_fallbacks": uploader.fallbacks,
         "upload_gib_per_s": upload_bytes / copy_s / 2**30 if copy_s > 0 else None,
         "staged_upload": bool(staged),
         "alloc_s": c1["alloc_s"] - counters0["alloc_s"],

@@ -469,6 +469,27 @@ def test_file_replaced_after_open_uploads_the_checked_bytes(device: Device,
     gpu.close()
 
 
+def test_refused_file_read_falls_back_to_the_mapping(device: Device, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the kernel will not read into mapped device memory, the checked mapping bytes are
+    copied instead and the scene still traces right."""
+    def refuse(*args: Any) -> int:
+        raise OSError(14, "Bad address")
+
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "refused", tables)
+    ref = device.load(scene)
+    monkeypatch.setattr(accel.os, "preadv", refuse)
+    gpu = device.load(scene)
+    assert gpu.stats["upload_source"] == "file" and gpu.stats["upload_read_fallbacks"] >= 3
+    assert ref.stats["upload_read_fallbacks"] == 0
+    o, d, r = _trace_mixed(gpu, scene)
+    r_ref = ref.trace(o, d)
+    assert r["hit"].any() and np.array_equal(r["t"], r_ref["t"])
+    gpu.close()
+    ref.close()
+
+
 def test_loads_reuse_the_pooled_scratch_and_build_storage(device: Device,
                                                           tmp_path: Path) -> None:
     """A second identical load allocates the scratch (and, with COMPACT copies, the build
