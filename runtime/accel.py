@@ -8,10 +8,13 @@ Vulkan structs are filled as numpy records laid out with the cffi offsets of the
 so nothing loops over geometries in Python; the only Python loops run once per BLAS (size query,
 create, compact copy), never per triangle or instance.
 
-Why the upload looks like this: copying out of the file mapping page-faults every 4 KiB and ran
-at 3.2 GiB/s on the H100 machine, so a scene from `runtime.open` is read with `os.preadv` straight
-from its file into the mapped buffer memory, on worker threads that release the GIL while the main
-thread does the BLAS setup (which needs only buffer addresses, not their contents).
+Why the upload looks like this: one thread copying 170 MB out of the file mapping ran at
+2.8-3.2 GiB/s on the H100 machine (50 ms against a 5 ms BLAS build). The copies now run on worker
+threads that release the GIL (8 threads: ~10 GiB/s there) while the main thread does the BLAS
+setup, which needs only buffer addresses, not their contents. A scene from `runtime.open` is read
+with `os.preadv` from its file straight into the mapped buffer memory (no page faults, nothing
+mapped into the process); per thread that measured the same as copying from the mapping (2.5 vs
+2.8 GiB/s there), so the threads, not the syscall, are the win.
 
 Invariants:
 
