@@ -26,6 +26,10 @@ from .scene_graph import Placements
 from .weld import unique_rows
 
 
+class SceneLimitError(ValueError):
+    """The scene does not fit the format's fixed-width fields (u32 ranges, 24-bit indices)."""
+
+
 @dataclass
 class CompileStats:
     instances: int = 0
@@ -71,7 +75,8 @@ def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placeme
     groups["triangle_count"] = np.bincount(group_of_geom, weights=tri_per_geom,
                                            minlength=n_groups).astype(np.int64)
     if geometries.shape[0] > fmt.MAX_CUSTOM_INDEX:
-        raise ValueError(f"{geometries.shape[0]} geometries exceed the 24-bit custom index")
+        raise SceneLimitError(f"{geometries.shape[0]} geometries exceed the 24-bit TLAS custom "
+                              "index")
     stats.blas_groups = int(np.count_nonzero(groups["geometry_count"]))
     stats.geometries = int(geometries.shape[0])
 

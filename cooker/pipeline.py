@@ -23,7 +23,7 @@ from runtime import format as fmt
 
 from . import __version__
 from .accessors import AccessorReader
-from .compile import compile_scene
+from .compile import SceneLimitError, compile_scene
 from .errors import Code
 from .gltf_io import Document, Limits, load
 from .ingest import SourcePrimitive, ingest
@@ -134,7 +134,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
             index_parts.append(tri.astype(np.uint32).reshape(-1))
         mesh_base.append(len(mesh_rows))
 
-    with timer.stage("compile"):
+    with timer.stage("compile"), _coded_limits(doc):
         meshes = _mesh_table(mesh_rows, vertex_parts, index_parts)
         vertices = np.concatenate(vertex_parts) if vertex_parts else np.zeros(0, fmt.VERTEX_DTYPE)
         indices = (np.concatenate(index_parts) if index_parts
@@ -183,6 +183,15 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
                             timings=timer.timings, warnings=warnings)
 
 
+@contextmanager
+def _coded_limits(doc: Document) -> Iterator[None]:
+    """A scene too large for the format's fixed-width fields is invalid input (exit 1)."""
+    try:
+        yield
+    except SceneLimitError as exc:
+        raise doc.error(Code.LIMIT, "", str(exc)) from None
+
+
 def input_hash(doc: Document, options: CookOptions) -> bytes:
     """SHA-256 over every input byte (the glTF/GLB and each buffer) and the options."""
     h = hashlib.sha256(b"himalaya-cook input v1\0")
@@ -209,7 +218,7 @@ def _mesh_table(rows: list[tuple], vertex_parts: list[np.ndarray],
     vcount = np.array([v.shape[0] for v in vertex_parts], dtype=np.int64)
     icount = np.array([i.shape[0] for i in index_parts], dtype=np.int64)
     if vcount.sum() >= 1 << 32 or icount.sum() >= 1 << 32:
-        raise ValueError("scene exceeds 2^32 vertices or indices")
+        raise SceneLimitError("the scene has 2^32 or more vertices or indices (u32 ranges)")
     meshes["vertex_count"] = vcount
     meshes["first_vertex"] = np.cumsum(vcount) - vcount
     meshes["index_count"] = icount

@@ -86,7 +86,9 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
 
     locals_ = _local_matrices(doc)
     visited = np.zeros(len(nodes), dtype=bool)
-    out_node: list[int] = []
+    # Blocks of placements (one per mesh node; k copies for an instanced node), joined once at
+    # the end: no Python work per instanced copy.
+    out_node: list[np.ndarray] = []
     out_world: list[np.ndarray] = []
     copies = 0
     stack: list[tuple[int, np.ndarray, str]] = []
@@ -110,23 +112,23 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
             if not isinstance(exts, dict):
                 raise doc.error(Code.SCHEMA, f"/nodes/{index}/extensions", "must be an object")
             inst = exts.get(INSTANCING)
-            if inst is not None:
-                mats = world @ _instancing_matrices(doc, reader, index, inst)
-                copies += mats.shape[0]
-                out_node.extend([index] * mats.shape[0])
-                out_world.extend(mats)
-            else:
-                out_node.append(index)
-                out_world.append(world)
+            mats = (world @ _instancing_matrices(doc, reader, index, inst) if inst is not None
+                    else world[None])
+            copies += mats.shape[0] if inst is not None else 0
+            out_node.append(np.full(mats.shape[0], index, dtype=np.int64))
+            out_world.append(mats)
         children = node.children or []
         if not isinstance(children, list):
             raise doc.error(Code.SCHEMA, f"/nodes/{index}/children", "must be an array")
         for c in range(len(children) - 1, -1, -1):
             stack.append((children[c], world, f"/nodes/{index}/children/{c}"))
 
-    node_arr = np.asarray(out_node, dtype=np.int64)
-    mesh_arr = np.asarray([nodes[i].mesh for i in out_node], dtype=np.int64)
-    world_arr = np.asarray(out_world, dtype=np.float64).reshape(-1, 4, 4)
+    node_arr = np.concatenate(out_node) if out_node else np.zeros(0, np.int64)
+    # Per node, not per copy; nodes outside the scene may hold anything (never read then).
+    node_mesh = np.array([n.mesh if type(n.mesh) is int else -1 for n in nodes], dtype=np.int64)
+    mesh_arr = node_mesh[node_arr]
+    world_arr = (np.concatenate(out_world) if out_world else np.zeros((0, 4, 4))).astype(
+        np.float64)
     if not np.all(np.isfinite(world_arr)):
         bad = int(node_arr[np.nonzero(~np.isfinite(world_arr).all(axis=(1, 2)))[0][0]])
         raise doc.error(Code.NON_FINITE, f"/nodes/{bad}", "world transform is not finite")

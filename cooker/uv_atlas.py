@@ -363,8 +363,16 @@ def _cache_path(cache_dir: pathlib.Path, key: str) -> pathlib.Path:
     return cache_dir / key[:2] / f"{key}.npz"
 
 
-def _cache_load(path: pathlib.Path, count: int) -> tuple[list[UnwrapResult], AtlasStats] | None:
-    """A cached group, or None when absent, unreadable or inconsistent (then we recompute)."""
+def _cache_load(path: pathlib.Path, count: int,
+                primitives: Sequence[Primitive] | None = None
+                ) -> tuple[list[UnwrapResult], AtlasStats] | None:
+    """A cached group, or None when absent, unreadable or inconsistent (then we recompute).
+
+    A cache file is untrusted: a truncated or stale entry must never crash a cook or change its
+    output, so every loaded array is checked against the primitives it claims to unwrap.
+    """
+    if not path.is_file():
+        return None
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(z["stats"].tobytes().decode())
@@ -372,9 +380,25 @@ def _cache_load(path: pathlib.Path, count: int) -> tuple[list[UnwrapResult], Atl
                 UnwrapResult(z[f"vm{k}"], z[f"ix{k}"], z[f"uv{k}"], z[f"ch{k}"])
                 for k in range(count)
             ]
-        return results, AtlasStats(**meta, cache_hit=True)
-    except (OSError, KeyError, ValueError, TypeError):
+        stats = AtlasStats(**meta, cache_hit=True)
+    except Exception:  # noqa: BLE001 - any unreadable entry (EOFError, BadZipFile, ...) = miss
         return None
+    if primitives is not None and not all(
+            _consistent(r, p) for r, p in zip(results, primitives, strict=True)):
+        return None
+    return results, stats
+
+
+def _consistent(r: UnwrapResult, prim: Primitive) -> bool:
+    positions, indices = prim
+    tri = np.asarray(indices).reshape(-1, 3)
+    vm, ix, uv = r.vertex_map, r.indices, r.uv
+    if (vm.ndim != 1 or ix.shape != tri.shape or uv.shape != (vm.shape[0], 2)
+            or r.chart.shape != (tri.shape[0],)):
+        return False
+    if vm.size and (int(vm.max()) >= len(positions)) or ix.size and int(ix.max()) >= vm.size:
+        return False
+    return bool(np.array_equal(vm[ix], tri) and np.all((uv >= 0) & (uv <= 1)))
 
 
 def _cache_store(path: pathlib.Path, results: list[UnwrapResult], stats: AtlasStats) -> None:
@@ -425,7 +449,7 @@ def unwrap_groups(
     if cache_dir is not None:
         for g, prims in enumerate(groups):
             keys[g] = cache_key(prims, options)
-            out[g] = _cache_load(_cache_path(cache_dir, keys[g]), len(prims))
+            out[g] = _cache_load(_cache_path(cache_dir, keys[g]), len(prims), prims)
             done += out[g] is not None
     misses = [g for g in range(total) if out[g] is None]
     if report:

@@ -32,8 +32,10 @@ def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     A 64-bit hash of each row is sorted (much faster than sorting 56-byte keys); rows that share a
     hash are then compared in full, and should two different rows ever collide the function falls
-    back to sorting the raw bytes, so the result is exact either way. Group ids follow the hash
-    order; callers renumber (`compact_first_use`) for a data-only deterministic order.
+    back to sorting the raw bytes, so the result is exact either way. `first[g]` is the smallest
+    row index of group g (a true first occurrence, whatever order the sort left equal keys in);
+    group ids follow the hash order, and callers renumber (`compact_first_use`, or sorting
+    `first`) for an order that depends on the data alone.
     """
     n = rows.shape[0]
     raw = np.ascontiguousarray(rows).view(np.uint8).reshape(n, -1)
@@ -50,7 +52,7 @@ def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             h ^= words[:, k]
             h *= np.uint64(0x100000001B3)
             h ^= h >> np.uint64(29)
-    order = np.argsort(h)  # group members are identical bytes: which one is first is moot
+    order = np.argsort(h)
     hs = h[order]
     new_group = np.empty(n, dtype=bool)
     new_group[:1] = True
@@ -64,7 +66,8 @@ def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     gid_sorted = np.cumsum(new_group) - 1
     inverse = np.empty(n, dtype=np.int64)
     inverse[order] = gid_sorted
-    first = order[new_group]
+    first = np.full(int(np.count_nonzero(new_group)), n, dtype=np.int64)
+    np.minimum.at(first, inverse, np.arange(n, dtype=np.int64))
     return first, inverse
 
 

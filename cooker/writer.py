@@ -86,6 +86,7 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | memoryview) -> None
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; outputs are shared artefacts
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -105,6 +106,12 @@ def write_scene(path: str | os.PathLike[str], tables: Mapping[fmt.SectionKind, n
     write_atomic(path, data)
     return WriteStats(file_bytes=len(data),
                       section_bytes={k.name.lower(): int(tables[k].nbytes) for k in tables})
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _fsync_dir(folder: Path) -> None:

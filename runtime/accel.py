@@ -232,6 +232,9 @@ def _validate_structure(scene: Scene) -> None:
         if np.any(custom != fg[gid]):
             raise _fail(scene, "a TLAS instance's custom index is not its group's first "
                         "geometry")
+        if np.any(tlas["sbt_offset_flags"] & np.uint32(0xFFFFFF)):
+            raise _fail(scene, "a TLAS instance has a non-zero SBT record offset (the pipeline "
+                        "has one hit group)")
 
 
 def validate_limits(scene: Scene, limits: Any) -> None:

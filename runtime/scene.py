@@ -280,6 +280,10 @@ def _check_ranges(fail: Any, v: dict[fmt.SectionKind, np.ndarray]) -> None:
         inst_flags = tlas["sbt_offset_flags"] >> np.uint32(24)
         if np.any(inst_flags & ~np.uint32(int(sum(fmt.InstanceFlags)))):
             raise fail("unknown TLAS instance flags")
+        if np.any(tlas["sbt_offset_flags"] & np.uint32(0xFFFFFF)):
+            # Version 1 has one hit group: a non-zero SBT offset would make a loader size its
+            # shader binding table from untrusted data (up to 2^24 records).
+            raise fail("a TLAS instance has a non-zero SBT record offset")
     for name, table in (("mesh", meshes), ("instance", inst)):
         if len(table) and not (np.all(np.isfinite(table["aabb_min"]))
                                and np.all(np.isfinite(table["aabb_max"]))):

@@ -305,3 +305,41 @@ def test_cli_exit_codes_and_no_output_on_invalid_input(tmp_path: Path, capsys) -
     assert cli.main(["inspect", str(out), "--json"]) == cli.EXIT_OK
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["triangles"] == 2 and summary["tlas_instances"] == 1
+
+
+def test_tlas_dedup_keeps_first_occurrences_in_traversal_order(tmp_path: Path) -> None:
+    # 40 meshes placed 2000 times at the identity: one TLAS instance per mesh, in the order each
+    # mesh was first reached (with --order source), whatever order the hash sort left them in.
+    rng = np.random.default_rng(5)
+    b = GltfBuilder()
+    p, i = quad()
+    for _ in range(40):
+        b.mesh([b.primitive(p, i, normals=np.tile([0, 0, 1], (4, 1)))])
+    order = rng.integers(0, 40, 2000)
+    for m in order:
+        b.node(mesh=int(m))
+    s = _cook(tmp_path, b, order="source")
+    _, first = np.unique(order, return_index=True)
+    assert s.tlas_instances["group_id"].tolist() == order[np.sort(first)].tolist()
+    assert s.metadata["stats"]["compile"]["tlas_duplicates_dropped"] == 2000 - 40
+
+
+def test_cooked_files_are_readable_by_others_per_the_umask(tmp_path: Path) -> None:
+    src = _quad_scene().write(tmp_path / "in.gltf")
+    old = os.umask(0o022)
+    try:
+        cook(src, tmp_path / "out.hscene")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out.hscene").stat().st_mode & 0o777 == 0o644
+
+
+def test_instanced_copies_follow_their_node_in_copy_order(tmp_path: Path) -> None:
+    b = _quad_scene()
+    t = np.arange(30, dtype=np.float32).reshape(10, 3)
+    b.doc["nodes"][0]["extensions"] = {"EXT_mesh_gpu_instancing": {
+        "attributes": {"TRANSLATION": b.accessor(t)}}}
+    b.doc["extensionsUsed"] = ["EXT_mesh_gpu_instancing"]
+    s = _cook(tmp_path, b, order="source")
+    assert s.instances.shape == (10,)
+    assert np.array_equal(s.instances["transform"][:, :3, 3], t)

@@ -95,6 +95,39 @@ def test_views_are_zero_copy_and_read_only(tmp_path) -> None:
     p = tmp_path / "s.hscene"
     p.write_bytes(build_scene_bytes(t, flags=0, input_hash=bytes(32)))
     with runtime.open(p) as scene:
-        assert scene.materials.base is not None
+        # Zero-copy: each view starts exactly at its section's offset inside the one mapping.
+        base = scene.sections.ctypes.data - fmt.HEADER_DTYPE.itemsize
+        for entry, name in zip(scene.sections, ("vertices", "indices", "meshes", "instances",
+                                                "groups", "geometries", "tlas_instances",
+                                                "materials"), strict=False):
+            view = getattr(scene, name)
+            if view.size:
+                assert view.ctypes.data == base + int(entry["offset"]), name
         assert not scene.materials.flags.writeable
         assert scene.metadata == {"source": "empty"}
+
+
+def test_open_rejects_a_non_zero_sbt_record_offset(tmp_path) -> None:
+    # A loader sizes its shader binding table from these 24 bits: version 1 has one hit group.
+    K = fmt.SectionKind
+    t = _empty_tables()
+    t[K.VERTICES] = np.zeros(3, fmt.VERTEX_DTYPE)
+    t[K.VERTICES]["position"] = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]
+    t[K.INDICES] = np.array([0, 1, 2], fmt.INDEX_DTYPE)
+    t[K.MATERIALS] = np.zeros(1, fmt.MATERIAL_DTYPE)
+    mesh = np.zeros(1, fmt.MESH_DTYPE)
+    mesh["vertex_count"], mesh["index_count"] = 3, 3
+    t[K.MESHES] = mesh
+    t[K.GROUPS] = np.array([(0, 1, 1)], fmt.GROUP_DTYPE)
+    t[K.GEOMETRIES] = np.array([(0, 0, 1)], fmt.GEOMETRY_DTYPE)
+    tlas = np.zeros(1, fmt.TLAS_INSTANCE_DTYPE)
+    tlas["transform"] = np.eye(4)[:3]
+    tlas["custom_index_mask"] = 0xFF << 24
+    t[K.TLAS_INSTANCES] = tlas
+    p = tmp_path / "s.hscene"
+    p.write_bytes(build_scene_bytes(t, flags=0, input_hash=bytes(32)))
+    runtime.open(p)
+    tlas["sbt_offset_flags"] = 0xFFFFFF
+    p.write_bytes(build_scene_bytes(t, flags=0, input_hash=bytes(32)))
+    with pytest.raises(runtime.SceneFormatError, match="SBT"):
+        runtime.open(p)

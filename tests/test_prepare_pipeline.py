@@ -122,3 +122,18 @@ def test_the_xatlas_cache_gives_byte_identical_output(tmp_path) -> None:
     assert any((tmp_path / "cache").rglob("*"))
     second, _ = cook(src, None, opts)
     assert first == second
+
+
+def test_a_corrupt_or_stale_cache_entry_is_recomputed_not_trusted(tmp_path) -> None:
+    b = _mirrored_cylinder()
+    src = b.write(tmp_path / "in.gltf")
+    opts = CookOptions(prepare=PrepareOptions(uv1="xatlas", atlas=SMALL_ATLAS,
+                                              cache_dir=tmp_path / "cache"))
+    reference, _ = cook(src, None, opts)
+    entries = [p for p in (tmp_path / "cache").rglob("*") if p.is_file()]
+    assert entries
+    for damage in (b"", b"PK\x03\x04 truncated"):
+        for p in entries:
+            p.write_bytes(damage)
+        again, _ = cook(src, None, opts)
+        assert again == reference
