@@ -105,7 +105,7 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
         node = nodes[index]
         world = parent @ locals_[index]
         if node.mesh is not None:
-            if not isinstance(node.mesh, int) or not 0 <= node.mesh < n_meshes:
+            if type(node.mesh) is not int or not 0 <= node.mesh < n_meshes:
                 raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
                                 f"mesh {node.mesh!r} does not exist")
             exts = node.extensions or {}
