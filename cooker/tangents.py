@@ -29,6 +29,7 @@ from cooker.tangents_lengyel import lengyel_tangents
 
 METHODS = ("mikktspace", "fast")
 _MIN_LEN = 1e-6  # a projected tangent shorter than this (relative) is treated as unusable
+_BLOCK = 1 << 16  # corners per block of the final elementwise pass (keeps temporaries in cache)
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
     c = p.shape[0]
     if method == "mikktspace":
         r = mikktspace.generate(p, n, uv)
-        xyz = r.tangent.astype(np.float64)
+        xyz = r.tangent
         w = np.where(r.orient, -1.0, 1.0)  # glTF's sign is the negated raw MikkTSpace sign
         ok = r.valid.copy()
         extra = dict(degenerate_triangles=r.degenerate_triangles,
@@ -89,13 +90,36 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
     else:
         raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
 
+    out = np.empty((c, 4), dtype=np.float32)
+    fallback = 0
+    for lo in range(0, c, _BLOCK):  # elementwise, in cache-sized blocks of corners
+        hi = min(lo + _BLOCK, c)
+        out[lo:hi], fb = _finish(xyz[lo:hi], w[lo:hi], ok[lo:hi], n[lo:hi])
+        fallback += fb
+    stats = TangentStats(method=method, corners=c, fallback_corners=fallback, **extra)
+    return out, stats
+
+
+def corner_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
+                    method: str = "mikktspace") -> np.ndarray:
+    """(C, 4) float32 per-corner tangents; see `corner_tangents_with_stats`."""
+    return corner_tangents_with_stats(positions, normals, uvs, method)[0]
+
+
+def _finish(xyz: np.ndarray, w: np.ndarray, ok: np.ndarray,
+            n: np.ndarray) -> tuple[np.ndarray, int]:
+    """Gram-Schmidt against the normalised normal in float64, fallback where unusable.
+
+    Returns the (B, 4) float32 tangents of one block and how many corners fell back.
+    """
     nd = n.astype(np.float64)
     nlen = np.linalg.norm(nd, axis=1)
     nu = nd / np.where(nlen > 0, nlen, 1.0)[:, None]
+    xyz = xyz.astype(np.float64)
     proj = xyz - nu * np.sum(nu * xyz, axis=1, keepdims=True)
     plen = np.linalg.norm(proj, axis=1)
-    ok &= np.isfinite(plen) & (plen > _MIN_LEN) & np.isfinite(nlen) & (nlen > 0)
-    out = np.empty((c, 4), dtype=np.float64)
+    ok = ok & np.isfinite(plen) & (plen > _MIN_LEN) & np.isfinite(nlen) & (nlen > 0)
+    out = np.empty((xyz.shape[0], 4), dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         out[:, :3] = proj / plen[:, None]
     out[:, 3] = w
@@ -104,11 +128,4 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
         safe_n = np.where((np.isfinite(nu).all(axis=1) & (nlen > 0))[:, None], nu,
                           np.array([0.0, 0.0, 1.0]))
         out[fb] = orthonormal_tangents(safe_n[fb]).astype(np.float64)
-    stats = TangentStats(method=method, corners=c, fallback_corners=int(fb.sum()), **extra)
-    return out.astype(np.float32), stats
-
-
-def corner_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
-                    method: str = "mikktspace") -> np.ndarray:
-    """(C, 4) float32 per-corner tangents; see `corner_tangents_with_stats`."""
-    return corner_tangents_with_stats(positions, normals, uvs, method)[0]
+    return out.astype(np.float32), int(fb.sum())
