@@ -193,9 +193,15 @@ def _coded_limits(doc: Document) -> Iterator[None]:
 
 
 def input_hash(doc: Document, options: CookOptions) -> bytes:
-    """SHA-256 over every input byte (the glTF/GLB and each buffer) and the options."""
+    """SHA-256 over every input byte (the glTF/GLB and each buffer) and the options.
+
+    Each byte is hashed once: a GLB's BIN chunk and data-URI buffers are already part of
+    ``source_bytes``, so only buffers read from their own files are added.
+    """
     h = hashlib.sha256(b"himalaya-cook input v1\0")
-    for part in (doc.source_bytes, *doc.buffers):
+    external = [part for part, buf in zip(doc.buffers, doc.gltf.buffers or [], strict=True)
+                if isinstance(buf.uri, str) and not buf.uri.startswith("data:")]
+    for part in (doc.source_bytes, *external):
         h.update(len(part).to_bytes(8, "little"))
         h.update(part)
     h.update(json.dumps(options.canonical(), sort_keys=True).encode())

@@ -343,3 +343,51 @@ def test_instanced_copies_follow_their_node_in_copy_order(tmp_path: Path) -> Non
     s = _cook(tmp_path, b, order="source")
     assert s.instances.shape == (10,)
     assert np.array_equal(s.instances["transform"][:, :3, 3], t)
+
+
+def _glb(doc: dict, blob: bytes) -> bytes:
+    import struct
+
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(blob),
+                                                                        0x004E4942) + blob
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
+
+
+def test_input_hash_covers_each_input_byte_once(tmp_path: Path) -> None:
+    """The GLB BIN chunk and data: URIs are bytes of the main file; only own files are added."""
+    import base64
+    import hashlib
+
+    from cooker import gltf_io
+    from cooker.pipeline import input_hash
+
+    b = GltfBuilder()
+    b.node(mesh=b.mesh([b.primitive(*quad())]))
+    blob = bytes(b.blob)
+    options = CookOptions()
+    canon = json.dumps(options.canonical(), sort_keys=True).encode()
+
+    def recipe(*parts: bytes) -> bytes:
+        h = hashlib.sha256(b"himalaya-cook input v1\0")
+        for part in parts:
+            h.update(len(part).to_bytes(8, "little") + part)
+        h.update(canon)
+        return h.digest()
+
+    glb = tmp_path / "a.glb"
+    glb.write_bytes(_glb(dict(b.doc, buffers=[{"byteLength": len(blob)}]), blob))
+    assert input_hash(gltf_io.load(glb), options) == recipe(glb.read_bytes())
+
+    data = tmp_path / "b.gltf"
+    uri = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    data.write_text(json.dumps(dict(b.doc, buffers=[{"uri": uri, "byteLength": len(blob)}])))
+    assert input_hash(gltf_io.load(data), options) == recipe(data.read_bytes())
+
+    ext = b.write(tmp_path / "c.gltf")
+    assert input_hash(gltf_io.load(ext), options) == recipe(ext.read_bytes(), blob)
+    # A changed buffer byte changes the hash, wherever the buffer lives.
+    (tmp_path / "c.bin").write_bytes(blob[:-1] + bytes([blob[-1] ^ 1]))
+    assert input_hash(gltf_io.load(ext), options) != recipe(ext.read_bytes(), blob)

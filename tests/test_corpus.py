@@ -269,7 +269,10 @@ def test_sample_header_hash_and_metadata_follow_format_md(cooked_sample: Cooked)
     assert {"source", "cooker", "options", "stats", "primitives", "warnings"} <= set(meta)
     assert meta["source"] == cooked_sample.source.name
     h = hashlib.sha256(b"himalaya-cook input v1\0")
-    for part in (cooked_sample.source.read_bytes(), *cooked_sample.doc.buffers):
+    own_files = [part for part, buf in zip(cooked_sample.doc.buffers,
+                                           cooked_sample.doc.gltf["buffers"], strict=True)
+                 if not buf.get("uri", "data:").startswith("data:")]  # BIN, data: in the file
+    for part in (cooked_sample.source.read_bytes(), *own_files):
         h.update(len(part).to_bytes(8, "little") + part)
     h.update(json.dumps(meta["options"], sort_keys=True).encode())
     at = fmt.HEADER_DTYPE.fields["input_hash"][1]  # raw bytes of the u8[32] field
