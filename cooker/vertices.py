@@ -22,6 +22,7 @@ from runtime import format as fmt
 
 from .basis import orthonormal_tangents
 from .ingest import SourcePrimitive
+from .normals import face_normals
 
 TangentMode = Literal["auto", "always", "never"]
 TangentMethod = Literal["mikktspace", "fast"]
@@ -130,13 +131,12 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
 
 
 def _flat_normals(corner_positions: np.ndarray, stats: VertexStats) -> np.ndarray:
-    p = corner_positions.astype(np.float64).reshape(-1, 3, 3)
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    zero = length[:, 0] == 0.0
-    n = np.where(zero[:, None], (0.0, 0.0, 1.0), n / np.where(zero, 1.0, length[:, 0])[:, None])
+    """glTF's flat normals on unwelded corners (3 per triangle); zero-area faces get +Z."""
+    fn, area2 = face_normals(corner_positions, np.arange(corner_positions.shape[0]))
+    zero = area2 <= 0.0
+    fn[zero] = (0.0, 0.0, 1.0)
     stats.zero_normals_replaced += int(zero.sum()) * 3
-    return np.repeat(n.astype(np.float32), 3, axis=0)
+    return np.repeat(fn.astype(np.float32), 3, axis=0)
 
 
 def _unit_normals(normals: np.ndarray, stats: VertexStats) -> np.ndarray:
