@@ -47,7 +47,7 @@ import numpy as np
 
 from . import format as fmt
 from . import vk
-from .scene import Scene, SceneFormatError
+from .scene import Scene, SceneFormatError, check_ranges
 
 if TYPE_CHECKING:
     from .device import Buffer, Device, GpuScene
@@ -184,57 +184,14 @@ def _fail(scene: Any, reason: str) -> SceneFormatError:
 
 
 def _validate_structure(scene: Scene) -> None:
-    """What `runtime.open` also checks (there, more strictly): ranges and cross-references."""
-    nv, ni = len(scene.vertices), len(scene.indices)
-    meshes, groups, geoms = scene.meshes, scene.groups, scene.geometries
-    fv = meshes["first_vertex"].astype(np.int64)
-    vc = meshes["vertex_count"].astype(np.int64)
-    fi = meshes["first_index"].astype(np.int64)
-    ic = meshes["index_count"].astype(np.int64)
-    if np.any(fv + vc > nv) or np.any(fi + ic > ni) or np.any(ic % 3):
-        raise _fail(scene, "a mesh's vertex or index range lies outside the vertex or index "
-                    "array")
-    has = ic > 0
-    if ni and np.any(has):
-        if np.any(vc[has] == 0):
-            raise _fail(scene, "a mesh has indices but no vertices")
-        # reduceat over interleaved [start_k, end_k] boundaries: even entries are exactly each
-        # mesh's index range, whatever the meshes' order (a sentinel keeps every end in range).
-        padded = np.append(scene.indices, np.uint32(0))
-        bounds = np.stack([fi[has], fi[has] + ic[has]], axis=1).reshape(-1)
-        mx = np.maximum.reduceat(padded, bounds)[0::2]
-        if np.any(mx.astype(np.int64) >= vc[has]):
-            raise _fail(scene, "an index is outside its mesh's vertex range")
-    ng = len(geoms)
-    if ng:
-        mid = geoms["mesh_id"].astype(np.int64)
-        if np.any(mid >= len(meshes)):
-            raise _fail(scene, "a geometry names a mesh that does not exist")
-        if np.any(ic[mid] == 0):
-            raise _fail(scene, "a geometry names a mesh without triangles")
-        if np.any(geoms["material_id"] >= max(len(scene.materials), 1)):
-            raise _fail(scene, "a geometry names a material that does not exist")
-        if np.any(geoms["flags"] & ~np.uint32(int(sum(fmt.GeometryFlags)))):
-            raise _fail(scene, "unknown geometry flags")
-    fg = groups["first_geometry"].astype(np.int64)
-    gc = groups["geometry_count"].astype(np.int64)
-    if np.any(fg + gc > ng):
-        raise _fail(scene, "a group's geometry range lies outside the geometry table")
-    tlas = scene.tlas_instances
-    if len(tlas):
-        gid = tlas["group_id"]
-        if np.any(gid >= len(groups)):
-            raise _fail(scene, "a TLAS instance names a group that does not exist")
-        gid = gid.astype(np.int64)
-        if np.any(gc[gid] == 0):
-            raise _fail(scene, "a TLAS instance names a group without geometry")
-        custom = (tlas["custom_index_mask"] & np.uint32(fmt.MAX_CUSTOM_INDEX)).astype(np.int64)
-        if np.any(custom != fg[gid]):
-            raise _fail(scene, "a TLAS instance's custom index is not its group's first "
-                        "geometry")
-        if np.any(tlas["sbt_offset_flags"] & np.uint32(0xFFFFFF)):
-            raise _fail(scene, "a TLAS instance has a non-zero SBT record offset (the pipeline "
-                        "has one hit group)")
+    """The cross-reference checks `runtime.open` runs, on the scene's arrays as they are now
+    (a caller may have replaced any of them since the file was opened)."""
+    K = fmt.SectionKind
+    views = {kind: np.asarray(getattr(scene, name)) for kind, name in (
+        (K.VERTICES, "vertices"), (K.INDICES, "indices"), (K.MESHES, "meshes"),
+        (K.INSTANCES, "instances"), (K.GROUPS, "groups"), (K.GEOMETRIES, "geometries"),
+        (K.TLAS_INSTANCES, "tlas_instances"), (K.MATERIALS, "materials"))}
+    check_ranges(lambda reason: _fail(scene, reason), views)
 
 
 def validate_limits(scene: Scene, limits: Any) -> None:

@@ -227,11 +227,11 @@ def _parse(path: Path, buf: mmap.mmap | bytes, size: int, verify: bool
         cursor = offset + nbytes
     if cursor != size:
         raise fail(f"{size - cursor} trailing bytes after the last section")
-    _check_ranges(fail, views)
+    check_ranges(fail, views)
     return header, sections, views
 
 
-def _check_ranges(fail: Any, v: dict[fmt.SectionKind, np.ndarray]) -> None:
+def check_ranges(fail: Any, v: dict[fmt.SectionKind, np.ndarray]) -> None:
     """Every cross-reference in range: what keeps a GPU from reading outside a buffer."""
     K = fmt.SectionKind
     nv, ni = len(v[K.VERTICES]), len(v[K.INDICES])
