@@ -231,11 +231,11 @@ def _chart(rows: list[dict], path: Path) -> None:
         xs = [r[method]["seconds"] for r in rows if "p999_deg" in r[method]]
         ys = [max(r[method]["p999_deg"], floor) for r in rows if "p999_deg" in r[method]]
         ax.scatter(xs, ys, marker=marker, color=color, label=label, s=50)
-        for r in rows:
+        for i, r in enumerate(rows):  # labels staggered: corpus points sit close together
             if "p999_deg" in r[method]:
                 ax.annotate(r["case"].split(":")[0].split("/")[0][:18],
                             (r[method]["seconds"], max(r[method]["p999_deg"], floor)),
-                            fontsize=7, xytext=(4, 3), textcoords="offset points")
+                            fontsize=7, xytext=(4, 3 - 9 * (i % 3)), textcoords="offset points")
     px = [r["peer_seconds"] for r in rows if "peer_seconds" in r]
     if px:
         ax.scatter(px, [floor] * len(px), marker="^", color="tab:green",
@@ -247,7 +247,7 @@ def _chart(rows: list[dict], path: Path) -> None:
     ax.set_title("Tangent generation: time vs angular error")
     ax.axhline(0.01, color="grey", lw=0.8, ls="--")
     ax.text(ax.get_xlim()[0], 0.012, " 0.01 deg target", fontsize=8, color="grey")
-    ax.legend(loc="center right", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
