@@ -529,12 +529,12 @@ def _excluded_pairs(gstart, gsize, os_s, ot_s, member_ok, thr):
     (3, N) projected vOs/vOt ``os_s``/``ot_s``; ``member_ok`` marks non-GWA members. Returns
     positions (f, t) in that order. Only pairs of distinct non-GWA members in groups of two
     or more can fail, and only in groups whose members are not provably within the threshold
-    of each other (_cone_safe): with the default 180 degree threshold a pair fails only when
-    its vectors are antiparallel to float32 rounding, so almost every group is skipped without
-    evaluating its pairs. The rest are bucketed by size: each size up to _BUCKET_MAX is one
-    dense (groups, k, k) float32 evaluation; larger groups enumerate their k * k pairs in
-    bounded chunks. Dots use the reference's operation order, and are symmetric, so the
-    decision is the reference's bit for bit.
+    of each other (_antipodal_free, _cone_safe): at the default 180 degree threshold a pair
+    fails only when its vectors are antiparallel to float32 rounding, so almost every group
+    is skipped without evaluating its pairs. The rest are bucketed by size: each size up to
+    _BUCKET_MAX is one dense (groups, k, k) float32 evaluation; larger groups enumerate their
+    k * k pairs in bounded chunks. Dots use the reference's operation order, and are
+    symmetric, so the decision is the reference's bit for bit.
     """
     empty = np.zeros(0, dtype=np.int64)
     cand = np.add.reduceat(member_ok.astype(np.int64), gstart) >= 2
@@ -598,14 +598,13 @@ def _antipodal_free(field: np.ndarray, gstart: np.ndarray, gsize: np.ndarray,
     |a|^2 <= 1.002) and a + b within 0.07 of zero. Some component k of a has |a_k| >= 0.576,
     so the group would hold values >= 0.5 and <= -0.5 in component k. A group where no
     component spans [-0.5, 0.5] is therefore safe. NaN members fail every comparison and are
-    not safe. Six min/max reductions, no per-pair work. ``member_ok`` is not needed: counting
-    GWA members too can only make a group look less safe.
+    not safe. Six min/max reductions, no per-pair work. ``gsize`` and ``member_ok`` are unused
+    (the signature is _cone_safe's): counting GWA members too only makes a group less safe.
     """
-    a = field  # GWA members are not masked out: extra vectors only make a group less safe
     with np.errstate(invalid="ignore", over="ignore"):
-        lo = np.minimum.reduceat(a, gstart, axis=1)
-        hi = np.maximum.reduceat(a, gstart, axis=1)
-        short = np.maximum.reduceat(_dot3(a, a), gstart) <= np.float32(1.002)
+        lo = np.minimum.reduceat(field, gstart, axis=1)
+        hi = np.maximum.reduceat(field, gstart, axis=1)
+        short = np.maximum.reduceat(_dot3(field, field), gstart) <= np.float32(1.002)
     spans = (lo <= np.float32(-0.5)) & (hi >= np.float32(0.5))
     # A NaN anywhere in a group makes lo/hi NaN there: neither comparison holds, so force it.
     bad = np.isnan(lo) | np.isnan(hi)

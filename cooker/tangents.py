@@ -79,7 +79,7 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
         r = mikktspace.generate(p, n, uv)
         xyz = r.tangent
         w = np.where(r.orient, -1.0, 1.0)  # glTF's sign is the negated raw MikkTSpace sign
-        ok = r.valid.copy()
+        ok = r.valid
         extra = dict(degenerate_triangles=r.degenerate_triangles,
                      zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
                      ordered_groups=r.ordered_groups, split_corners=r.split_corners)
