@@ -25,7 +25,7 @@ apt-get "${o[@]}" update -qq
   --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux_2_28_x86_64 -d build/gpu/wheels \
   vulkan==1.3.275.1 cffi pycparser pygltflib dataclasses-json marshmallow deprecated embreex \
-  xatlas click
+  xatlas  # click, numpy, scipy, matplotlib, pytest: already in the device image
 
 "$PY" -m runtime.rt_pipeline build/spv
 rm -rf build/gpu/shared/corpus

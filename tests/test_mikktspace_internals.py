@@ -104,9 +104,9 @@ def test_zero_degree_threshold_leaves_each_corner_its_own_triangle_frame():
     r0 = mk.generate(p, n, uv, angular_threshold_deg=0.0)
     r180 = mk.generate(p, n, uv)
     assert r0.valid.all() and r180.valid.all()
-    own = mk._normalize_nz(mk._project(np.repeat(mk._triangle_frames(
+    own = mk._project(np.repeat(mk._triangle_frames(
         np.ascontiguousarray(p.T), np.ascontiguousarray(uv.T))[0], 3, axis=1),
-        np.ascontiguousarray(n.T))).T
+        np.ascontiguousarray(n.T)).T  # each corner's own triangle vOs, projected, normalised
     centre = np.arange(0, 18, 3)
     np.testing.assert_allclose(r0.tangent[centre], own[centre], atol=1e-6)
     assert r0.split_corners >= 6
