@@ -200,8 +200,8 @@ VK_KHR_RAY_QUERY_EXTENSION_NAME = "VK_KHR_ray_query"
 VK_EXT_DEBUG_UTILS_EXTENSION_NAME = "VK_EXT_debug_utils"
 VALIDATION_LAYER_NAME = "VK_LAYER_KHRONOS_validation"
 
-# The binding's Python constants that differ from the headers (measured; see ../shared/FACTS.md).
-# Kept as data so the test shows the binding is still wrong and this module is still needed.
+# The binding's Python constants that differ from the Vulkan 1.3 headers (vulkan 1.3.275.1 from PyPI,
+# each value compared with the header's; tests/test_vk_constants.py repeats that comparison). Kept as data so the test shows the binding is still wrong and this module is still needed.
 KNOWN_WRONG_IN_BINDING = (
     "VK_INDEX_TYPE_NONE_KHR",
     "VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR",

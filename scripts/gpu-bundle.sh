@@ -1,13 +1,12 @@
 #!/usr/bin/env bash
-# Prepare what the NVIDIA device machine lacks, in ignored folders of this checkout, so that the
-# device tool can carry it: the Vulkan loader and validation layer (.gl/, Debian amd64 .debs),
-# Python 3.12 wheels of the dependencies its image does not hold (build/gpu/wheels), SPIR-V
-# compiled here (build/spv; it has no glslang), and a transient copy of ../shared/corpus
-# (build/gpu/shared, deleted by `scripts/gpu-bundle.sh --clean`; never committed).
-#
-# Then call the device tool's run with carry [".gl", "build/gpu", "build/spv"] and the command
-# `bash scripts/gpu-run.sh` (runtime tests on the GPU with the validation layer, then
-# bench_runtime into $OUT/bench).
+# Gather, in ignored folders of this checkout, what a machine with an NVIDIA driver and Python 3.12
+# but no Vulkan SDK lacks to run the runtime tests and bench_runtime offline:
+#   .gl/              the Vulkan loader, GL libraries and the Khronos validation layer (Debian amd64 .debs);
+#   build/gpu/wheels  Python 3.12 wheels of the dependencies such a machine usually does not hold;
+#   build/spv/        the SPIR-V of shaders/ (such a machine usually has no glslang);
+#   build/gpu/shared  a transient copy of the corpus beside the checkout (`--clean` deletes it; it is
+#                     never committed).
+# Copy the checkout with those three folders to that machine and run `bash scripts/gpu-run.sh` there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -21,13 +20,14 @@ apt-get "${o[@]}" update -qq
 (cd .gl && apt-get "${o[@]}" download libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 \
   libgles2 vulkan-validationlayers)
 
+# click, numpy, scipy, matplotlib and pytest are assumed present beside that machine's Python.
 "$PY" -m pip download -q --only-binary=:all: --no-deps --implementation cp --python-version 3.12 \
   --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux_2_28_x86_64 -d build/gpu/wheels \
   vulkan==1.3.275.1 cffi pycparser pygltflib dataclasses-json marshmallow deprecated embreex \
-  xatlas  # click, numpy, scipy, matplotlib, pytest: already in the device image
+  xatlas
 
 "$PY" -m runtime.rt_pipeline build/spv
 rm -rf build/gpu/shared/corpus
-cp -r ../shared/corpus build/gpu/shared/
+if [ -d ../shared/corpus ]; then cp -r ../shared/corpus build/gpu/shared/; fi
 du -sh .gl build/gpu build/spv

@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
-# Runs on the NVIDIA device machine, over what scripts/gpu-bundle.sh prepared: unpack the
-# Vulkan loader and GL libraries (into /, as the device tool's README prescribes) and the
-# validation layer (into /tmp), install the wheels beside the image's Python, then the runtime
-# tests on the GPU with validation on, and bench_runtime into $OUT/bench.
+# On a machine with an NVIDIA driver and no Vulkan SDK, over what scripts/gpu-bundle.sh gathered:
+# unpack the Vulkan loader and GL libraries (into /) and the validation layer (into /tmp), install
+# the wheels beside the machine's Python, then run the runtime tests on the GPU with validation
+# on, and bench_runtime into $OUT/bench (build/bench-gpu/bench when OUT is unset).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 for f in .gl/lib*.deb; do dpkg -x "$f" /; done; ldconfig
 mkdir -p /tmp/vvl && dpkg -x .gl/vulkan-validationlayers_*.deb /tmp/vvl
 export VK_LAYER_PATH=/tmp/vvl/usr/share/vulkan/explicit_layer.d
 export LD_LIBRARY_PATH=/tmp/vvl/usr/lib/x86_64-linux-gnu
+# Container images of the NVIDIA driver keep its ICD manifest here rather than in /usr/share.
 icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
 if [ -f "$icd" ]; then export VK_DRIVER_FILES="$icd"; fi
 [ -d /tmp/pylib ] || python3 -m pip install -q --no-index --no-deps --target /tmp/pylib \
