@@ -9,19 +9,17 @@ failure at any point leaves the previous output (or none), never a partial file.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from runtime import format as fmt
+from runtime.atomic import write_atomic
 
 
 @dataclass(frozen=True)
@@ -79,26 +77,6 @@ def build_scene_bytes(tables: Mapping[fmt.SectionKind, np.ndarray], *, flags: in
     return bytes(out)
 
 
-def write_atomic(path: str | os.PathLike[str], data: bytes | memoryview) -> None:
-    """Write `data` to `path` so that readers see the old file or the whole new one."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; outputs are shared artefacts
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(folder)
-
-
 def write_scene(path: str | os.PathLike[str], tables: Mapping[fmt.SectionKind, np.ndarray], *,
                 flags: int, input_hash: bytes) -> WriteStats:
     """Build and atomically write a scene file; return its size and per-section byte counts."""
@@ -106,22 +84,3 @@ def write_scene(path: str | os.PathLike[str], tables: Mapping[fmt.SectionKind, n
     write_atomic(path, data)
     return WriteStats(file_bytes=len(data),
                       section_bytes={k.name.lower(): int(tables[k].nbytes) for k in tables})
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        dfd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dfd)
-    except OSError:
-        pass
-    finally:
-        os.close(dfd)

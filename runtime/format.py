@@ -24,6 +24,7 @@ Invariants (checked by `runtime.scene.open` and by the tests):
 from __future__ import annotations
 
 import enum
+from typing import Any
 
 import numpy as np
 
@@ -174,6 +175,42 @@ assert TLAS_INSTANCE_DTYPE.itemsize == 64
 
 CUSTOM_INDEX_BITS = 24
 MAX_CUSTOM_INDEX = (1 << CUSTOM_INDEX_BITS) - 1
+SBT_OFFSET_BITS = 24
+MAX_SBT_OFFSET = (1 << SBT_OFFSET_BITS) - 1
+MAX_BYTE_FIELD = 0xFF
+"""The mask and the instance flags are the top 8 bits of their words."""
+
+
+def pack_tlas_words(custom_index: Any, mask: Any, sbt_offset: Any,
+                    flags: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The (``custom_index_mask``, ``sbt_offset_flags``) u32 words of a TLAS instance.
+
+    VkAccelerationStructureInstanceKHR packs a 24-bit field and an 8-bit field into each u32
+    (C bit-fields, low bits first); this pair is the one place that spells the packing out.
+    Inputs broadcast like numpy arrays; a value that does not fit its field raises ValueError
+    rather than spilling into its neighbour.
+    """
+    fields = [(custom_index, MAX_CUSTOM_INDEX, "custom index"), (mask, MAX_BYTE_FIELD, "mask"),
+              (sbt_offset, MAX_SBT_OFFSET, "SBT record offset"),
+              (flags, MAX_BYTE_FIELD, "instance flags")]
+    words = []
+    for value, limit, what in fields:
+        arr = np.asarray(value, dtype=np.int64)
+        if arr.size and (arr.min() < 0 or arr.max() > limit):
+            raise ValueError(f"TLAS {what} out of range 0..{limit}")
+        words.append(arr.astype(np.uint32))
+    low_index, high_mask, low_sbt, high_flags = words
+    shift = np.uint32(CUSTOM_INDEX_BITS)
+    return low_index | (high_mask << shift), low_sbt | (high_flags << shift)
+
+
+def unpack_tlas_words(tlas: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(custom_index, mask, sbt_offset, flags), u32 arrays, of a ``TLAS_INSTANCE_DTYPE`` table."""
+    shift = np.uint32(CUSTOM_INDEX_BITS)
+    first = np.asarray(tlas["custom_index_mask"], dtype=np.uint32)
+    second = np.asarray(tlas["sbt_offset_flags"], dtype=np.uint32)
+    return (first & np.uint32(MAX_CUSTOM_INDEX), first >> shift,
+            second & np.uint32(MAX_SBT_OFFSET), second >> shift)
 
 
 class AlphaMode(enum.IntEnum):
@@ -208,6 +245,19 @@ SECTION_DTYPES: dict[SectionKind, np.dtype] = {
 }
 """Every section kind a version-1 file has, each exactly once, in this order."""
 
+SECTION_ATTRIBUTES: dict[SectionKind, str] = {
+    SectionKind.VERTICES: "vertices",
+    SectionKind.INDICES: "indices",
+    SectionKind.MESHES: "meshes",
+    SectionKind.INSTANCES: "instances",
+    SectionKind.GROUPS: "groups",
+    SectionKind.GEOMETRIES: "geometries",
+    SectionKind.TLAS_INSTANCES: "tlas_instances",
+    SectionKind.MATERIALS: "materials",
+    SectionKind.METADATA: "metadata",
+}
+"""The attribute of `runtime.scene.Scene` (and of the cooker's tables) holding each section."""
+
 # Vulkan vertex input, without importing Vulkan: VkFormat numbers from vulkan_core.h.
 VK_FORMAT_R32G32_SFLOAT = 103
 VK_FORMAT_R32G32B32_SFLOAT = 106
@@ -221,7 +271,8 @@ _VK_FORMAT_OF_COMPONENTS = {
 }
 
 
-def align_up(value: int, alignment: int = SECTION_ALIGNMENT) -> int:
+def align_up(value: Any, alignment: int = SECTION_ALIGNMENT) -> Any:
+    """The smallest multiple of `alignment` >= `value`; an int or an integer numpy array."""
     return (value + alignment - 1) // alignment * alignment
 
 
