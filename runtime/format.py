@@ -283,3 +283,59 @@ def vertex_attribute_formats() -> list[tuple[int, int, int]]:
         base, offset = VERTEX_DTYPE.fields[name][:2]
         out.append((location, _VK_FORMAT_OF_COMPONENTS[base.shape[0]], offset))
     return out
+
+
+# --- GPU-side records ---------------------------------------------------------------------------
+# Not stored in the file: what the ray tracing shaders in shaders/ read and write, defined here
+# beside the file records so both ABIs live in one place. tests/test_shader_records.py parses the
+# GLSL declarations and checks each member's name, type and std430 offset and each record's size
+# against these dtypes. An address is a u64 here and a uvec2 (low word first) in GLSL, where
+# GL_EXT_buffer_reference_uvec2 turns it into a reference without the shaderInt64 feature.
+
+GEOMETRY_INFO_DTYPE = np.dtype(
+    [
+        ("vertex_address", "<u8"),  # the geometry's mesh's first vertex (VERTEX_DTYPE stride)
+        ("index_address", "<u8"),  # the mesh's first index (INDEX_DTYPE, local to the mesh)
+        ("material", "<u4"),  # into MATERIALS
+        ("pad", "<u4"),
+    ]
+)
+"""One record per geometry-table row (GLSL `GeometryInfo`): the closest-hit shader reads row
+``gl_InstanceCustomIndexEXT + gl_GeometryIndexEXT``, the runtime writes it at load."""
+assert GEOMETRY_INFO_DTYPE.itemsize == 24
+
+RAY_RECORD_DTYPE = np.dtype(
+    [("origin", "<f4", (3,)), ("tmin", "<f4"), ("direction", "<f4", (3,)), ("tmax", "<f4")]
+)
+"""One ray of a trace (GLSL `Ray`), read by the raygen shader at its launch index."""
+assert RAY_RECORD_DTYPE.itemsize == 32
+
+HIT_RECORD_DTYPE = np.dtype(
+    [
+        ("hit", "<u4"),  # 1 on a hit, 0 on a miss
+        ("instance", "<u4"),  # gl_InstanceID: the TLAS_INSTANCES row
+        ("custom_index", "<u4"),  # gl_InstanceCustomIndexEXT: the group's first geometry
+        ("geometry", "<u4"),  # gl_GeometryIndexEXT: the geometry within the BLAS
+        ("primitive", "<u4"),  # gl_PrimitiveID: the triangle within the geometry's mesh
+        ("t", "<f4"),
+        ("u", "<f4"),  # barycentrics of corners 1 and 2
+        ("v", "<f4"),
+        ("normal", "<f4", (3,)),  # interpolated shading normal, world space, unit length
+        ("pad", "<f4"),
+    ]
+)
+"""The closest hit the raygen shader writes per ray (GLSL `Hit`); the miss shader leaves `hit` 0,
+the ids 0xFFFFFFFF, `t` -1 and the rest 0."""
+assert HIT_RECORD_DTYPE.itemsize == 48
+
+PUSH_CONSTANTS_DTYPE = np.dtype(
+    [
+        ("rays", "<u8"),  # RAY_RECORD_DTYPE[count]
+        ("hits", "<u8"),  # HIT_RECORD_DTYPE[count]
+        ("geometry_info", "<u8"),  # GEOMETRY_INFO_DTYPE[geometry count]
+        ("count", "<u4"),  # rays in this dispatch
+        ("width", "<u4"),  # launch width: ray index = launch y * width + launch x
+    ]
+)
+"""The push constants of every trace stage (GLSL `Push`)."""
+assert PUSH_CONSTANTS_DTYPE.itemsize == 32
