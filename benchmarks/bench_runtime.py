@@ -52,8 +52,8 @@ def _instanced_tables(count: int) -> dict:
     tlas["transform"][:, 0, 0] = tlas["transform"][:, 1, 1] = tlas["transform"][:, 2, 2] = 1
     tlas["transform"][:, 0, 3] = k % side
     tlas["transform"][:, 1, 3] = k // side
-    tlas["custom_index_mask"] = 0xFF << 24
-    tlas["sbt_offset_flags"] = int(fmt.InstanceFlags.TRIANGLE_FACING_CULL_DISABLE) << 24
+    tlas["custom_index_mask"], tlas["sbt_offset_flags"] = fmt.pack_tlas_words(
+        0, fmt.MAX_BYTE_FIELD, 0, int(fmt.InstanceFlags.TRIANGLE_FACING_CULL_DISABLE))
     inst = np.zeros(count, fmt.INSTANCE_DTYPE)
     inst["transform"][:] = np.eye(4, dtype=np.float32)
     inst["transform"][:, 0, 3] = k % side
@@ -130,7 +130,7 @@ def run(out_dir: Path, quick: bool) -> dict:
     result: dict[str, Any] = {"device": device.name, "device_create_s": device_s,
                               "instance_s": device.timings["instance_s"], "quick": quick}
     with tempfile.TemporaryDirectory() as tmp:
-        from cooker.writer import write_scene
+        from runtime.container import write_scene
 
         terrain_path = Path(tmp) / "terrain.hscene"
         write_scene(terrain_path, _terrain_tables(groups, n), flags=0, input_hash=bytes(32))

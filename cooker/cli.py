@@ -14,6 +14,9 @@ from typing import Any
 import click
 import numpy as np
 
+import runtime
+from runtime import format as fmt
+
 from . import __version__
 from .errors import CookError
 from .gltf_io import Limits
@@ -134,8 +137,6 @@ def inspect_cmd(scene: Path, as_json: bool) -> None:
 
 def inspect_summary(path: Path) -> dict[str, Any]:
     """The `inspect --json` object: counts read from the file's tables and metadata."""
-    import runtime
-
     with runtime.open(path) as s:
         stats = s.metadata.get("stats", {})
         kinds: dict[str, int] = {}
@@ -149,7 +150,8 @@ def inspect_summary(path: Path) -> dict[str, Any]:
             "indices": int(s.indices.shape[0]),
             "triangles": s.triangle_count,
             "meshes": int(s.meshes.shape[0]),
-            "degenerate_meshes": int(np.count_nonzero(s.meshes["flags"] & 1)),
+            "degenerate_meshes": int(np.count_nonzero(
+                s.meshes["flags"] & fmt.MeshFlags.DEGENERATE)),
             "instances": int(s.instances.shape[0]),
             "blas_groups": int(np.count_nonzero(s.groups["geometry_count"])),
             "geometries": int(s.geometries.shape[0]),
@@ -259,8 +261,6 @@ def main(argv: list[str] | None = None) -> int:
         exc.show()
         return EXIT_USAGE
     except Exception as exc:  # a bug of ours, not the user's input
-        import runtime
-
         if isinstance(exc, runtime.SceneFormatError):
             click.echo(f"error: {exc}", err=True)
             return EXIT_INVALID

@@ -20,6 +20,8 @@ from typing import Any, Literal
 import numpy as np
 
 from runtime import format as fmt
+from runtime.atomic import write_atomic
+from runtime.container import build_scene_bytes, encode_metadata
 
 from . import __version__
 from .accessors import AccessorReader
@@ -32,7 +34,6 @@ from .prepare import PrepareOptions, prepare, stats_dict
 from .scene_graph import traverse
 from .vertices import MaterialInfo, VertexOptions, VertexStats, build_vertices
 from .weld import compact_first_use, weld
-from .writer import build_scene_bytes, encode_metadata, write_atomic
 
 OrderMode = Literal["morton", "source"]
 

@@ -89,7 +89,7 @@ def write_png(path: str | os.PathLike[str], image: np.ndarray) -> None:
     png = (b"\x89PNG\r\n\x1a\n"
            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
-    from .writer import write_atomic
+    from runtime.atomic import write_atomic
 
     write_atomic(path, png)
 

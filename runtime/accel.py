@@ -47,7 +47,8 @@ import numpy as np
 
 from . import format as fmt
 from . import vk
-from .scene import Scene, SceneFormatError, check_ranges
+from .checks import SceneCode, SceneFormatError, check_tables
+from .scene import Scene
 
 if TYPE_CHECKING:
     from .device import Buffer, Device, GpuScene
@@ -180,7 +181,7 @@ def validate(scene: Scene, limits: Any) -> None:
 
 
 def _fail(scene: Any, reason: str) -> SceneFormatError:
-    return SceneFormatError(getattr(scene, "path", "<scene>"), reason)
+    return SceneFormatError(getattr(scene, "path", "<scene>"), reason, SceneCode.RANGE)
 
 
 def _validate_structure(scene: Scene) -> None:
@@ -191,7 +192,7 @@ def _validate_structure(scene: Scene) -> None:
         (K.VERTICES, "vertices"), (K.INDICES, "indices"), (K.MESHES, "meshes"),
         (K.INSTANCES, "instances"), (K.GROUPS, "groups"), (K.GEOMETRIES, "geometries"),
         (K.TLAS_INSTANCES, "tlas_instances"), (K.MATERIALS, "materials"))}
-    check_ranges(lambda reason: _fail(scene, reason), views)
+    check_tables(views, getattr(scene, "path", "<scene>"))
 
 
 def validate_limits(scene: Scene, limits: Any) -> None:

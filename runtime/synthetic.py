@@ -4,7 +4,7 @@ Why: the runtime's proofs need scenes with known geometry (mirrored instances, d
 groups, a million triangles, an empty scene) that a cook of a glTF file cannot produce on
 demand. The tables follow every invariant of `runtime.format` (meshes tile the vertex and index
 arrays, indices local to their mesh, the TLAS custom index is the group's first geometry), so
-`cooker.writer.write_scene` + `runtime.open` accept them like a cooked file.
+`runtime.container.write_scene` + `runtime.open` accept them like a cooked file.
 """
 
 from __future__ import annotations
@@ -93,8 +93,8 @@ def scene_tables(groups: list[list[Primitive]], placements: list[Placement],
     for i, pl in enumerate(live_pl):  # once per placement; tests and demos place few
         t = np.asarray(pl.transform, np.float64)
         tlas[i]["transform"] = t[:3, :4]
-        tlas[i]["custom_index_mask"] = int(grp["first_geometry"][pl.group]) | (pl.mask << 24)
-        tlas[i]["sbt_offset_flags"] = pl.flags << 24
+        tlas[i]["custom_index_mask"], tlas[i]["sbt_offset_flags"] = fmt.pack_tlas_words(
+            grp["first_geometry"][pl.group], pl.mask, 0, pl.flags)
         tlas[i]["group_id"] = pl.group
         for m in np.flatnonzero(meshes["group_id"] == pl.group):
             corners = np.array(np.meshgrid(*zip(meshes["aabb_min"][m], meshes["aabb_max"][m],

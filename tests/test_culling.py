@@ -293,7 +293,7 @@ def test_strided_records_and_separate_arrays_give_the_same_indices() -> None:
 
 
 def _tiny_scene(tmp_path):
-    from cooker.writer import write_scene
+    from runtime.container import write_scene
 
     K = fmt.SectionKind
     verts = np.zeros(3, fmt.VERTEX_DTYPE)

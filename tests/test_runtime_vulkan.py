@@ -25,7 +25,7 @@ from runtime import synthetic as syn
 
 vk_binding = pytest.importorskip("vulkan")
 
-from cooker.writer import write_scene  # noqa: E402
+from runtime.container import write_scene  # noqa: E402
 from runtime.device import Device, DeviceError  # noqa: E402
 
 pytestmark = pytest.mark.vulkan

@@ -27,23 +27,15 @@ from cooker.validate import (
     scene_error_code,
     validate_file,
 )
-from cooker.writer import build_scene_bytes
+from runtime.container import build_scene_bytes
 from runtime import format as fmt
-from tests.test_security import quad_gltf, write_quad
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.support.gltf import quad_gltf, write_gltf, write_quad
+from tests.support.paths import REPO_ROOT
 
 
 def codes(path: Path, **cfg: Any) -> dict[str, Any]:
     rep = validate_file(path, ValidateConfig(**cfg))
     return {f.code: f for f in rep.findings}
-
-
-def write(folder: Path, g: dict, data: bytes, name: str = "a.gltf") -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "quad.bin").write_bytes(data)
-    (folder / name).write_text(json.dumps(g))
-    return folder / name
 
 
 def with_buffer(g: dict, data: bytes, arrays: list[tuple[np.ndarray, dict]]) -> bytes:
@@ -61,7 +53,7 @@ def with_buffer(g: dict, data: bytes, arrays: list[tuple[np.ndarray, dict]]) -> 
 
 
 def test_every_code_is_documented_with_its_severity() -> None:
-    doc = (REPO / "docs" / "VALIDATION.md").read_text(encoding="utf-8")
+    doc = (REPO_ROOT / "docs" / "VALIDATION.md").read_text(encoding="utf-8")
     rows = dict(re.findall(r"^\| `([A-Z_0-9]+)` \| (error|warning|info) \|", doc, re.M))
     assert set(c.value for c in Code) <= set(CODES)
     assert rows == {c: s.label for c, (s, _) in CODES.items()}
@@ -81,7 +73,7 @@ def test_non_unit_normals_are_one_aggregated_finding(tmp_path: Path) -> None:
     nrm[::2] = (0, 0, 1)
     start = g["bufferViews"][1]["byteOffset"]
     data = data[:start] + nrm.tobytes() + data[start + nrm.nbytes:]
-    f = codes(write(tmp_path, g, data))["W_NON_UNIT_NORMAL"]
+    f = codes(write_gltf(tmp_path, g, data))["W_NON_UNIT_NORMAL"]
     assert f.count == nv // 2 and f.pointer == "/meshes/0/primitives/0/attributes/NORMAL"
     assert f.locations == [f"{f.pointer}/{i}" for i in (1, 3, 5, 7, 9)]
 
@@ -91,7 +83,7 @@ def test_tangent_w_other_than_plus_minus_one(tmp_path: Path) -> None:
     tan = np.array([[1, 0, 0, 1], [1, 0, 0, -1], [1, 0, 0, 0.5], [1, 0, 0, 0]], np.float32)
     data = with_buffer(g, data, [(tan, {"componentType": 5126, "count": 4, "type": "VEC4"})])
     g["meshes"][0]["primitives"][0]["attributes"]["TANGENT"] = 3
-    f = codes(write(tmp_path, g, data))["W_TANGENT_W"]
+    f = codes(write_gltf(tmp_path, g, data))["W_TANGENT_W"]
     assert f.count == 2 and f.locations[0].endswith("/TANGENT/2")
 
 
@@ -100,7 +92,7 @@ def test_repeated_index_and_zero_area_are_told_apart(tmp_path: Path) -> None:
     idx = np.array([0, 1, 4, 0, 0, 4, 0, 1, 2, 3, 3, 3], np.uint32)  # ok, repeat, collinear, rep
     data = with_buffer(g, data, [(idx, {"componentType": 5125, "count": 12, "type": "SCALAR"})])
     g["meshes"][0]["primitives"][0]["indices"] = 3
-    found = codes(write(tmp_path, g, data))
+    found = codes(write_gltf(tmp_path, g, data))
     assert found["W_DEGENERATE_INDEX"].count == 2
     assert found["W_ZERO_AREA"].count == 1
     assert found["W_ZERO_AREA"].locations == ["/meshes/0/primitives/0/triangles/2"]
@@ -113,7 +105,7 @@ def test_points_lines_missing_normals_and_empty_groups(tmp_path: Path) -> None:
     g["meshes"].append({"primitives": [{"attributes": {"POSITION": 0}, "indices": 2}]})
     g["nodes"] += [{"mesh": 1}, {"mesh": 2}]
     g["scenes"][0]["nodes"] += [1, 2]
-    found = codes(write(tmp_path, g, data))
+    found = codes(write_gltf(tmp_path, g, data))
     assert found["W_NON_TRIANGLES"].pointer == "/meshes/1/primitives/0"
     assert found["W_EMPTY_GROUP"].pointer == "/meshes/1"
     assert found["I_FLAT_NORMALS"].pointer == "/meshes/2/primitives/0"
@@ -125,7 +117,7 @@ def test_unused_meshes_and_accessors(tmp_path: Path) -> None:
     g["meshes"].append(copy.deepcopy(g["meshes"][0]))
     data = with_buffer(g, data, [(np.zeros(3, np.float32), {"componentType": 5126,
                                                             "count": 3, "type": "SCALAR"})])
-    found = codes(write(tmp_path, g, data))
+    found = codes(write_gltf(tmp_path, g, data))
     assert found["I_UNUSED_MESH"].pointer == "/meshes/1"
     assert found["I_UNUSED_ACCESSOR"].locations == ["/accessors/3"]
 
@@ -137,16 +129,16 @@ def test_mirrored_instances_and_mixed_sidedness(tmp_path: Path) -> None:
     g["materials"] = [{"doubleSided": True}, {"doubleSided": False}]
     g["nodes"] = [{"mesh": 0}, {"mesh": 0, "scale": [-1, 1, 1]}]
     g["scenes"][0]["nodes"] = [0, 1]
-    found = codes(write(tmp_path, g, data))
+    found = codes(write_gltf(tmp_path, g, data))
     assert found["I_MIRRORED_INSTANCE"].locations == ["/nodes/1"]
     assert found["W_MIXED_DOUBLE_SIDED"].pointer == "/meshes/0"
 
 
 def test_extensions_required_lacking_and_used_but_ignored(tmp_path: Path) -> None:
     g, data = quad_gltf(extensionsUsed=["EXT_unknown_thing"])
-    assert "W_EXTENSION_IGNORED" in codes(write(tmp_path / "a", g, data))
+    assert "W_EXTENSION_IGNORED" in codes(write_gltf(tmp_path / "a", g, data))
     g["extensionsRequired"] = ["EXT_unknown_thing"]
-    f = codes(write(tmp_path / "b", g, data))["E_UNSUPPORTED_EXTENSION"]
+    f = codes(write_gltf(tmp_path / "b", g, data))["E_UNSUPPORTED_EXTENSION"]
     assert f.pointer == "/extensionsRequired/0"
 
 
@@ -154,7 +146,7 @@ def test_every_bad_primitive_is_reported_not_just_the_first(tmp_path: Path) -> N
     g, data = quad_gltf()
     prim = g["meshes"][0]["primitives"][0]
     g["meshes"][0]["primitives"] = [dict(prim, indices=9), prim, dict(prim, mode=9)]
-    found = validate_file(write(tmp_path, g, data)).findings
+    found = validate_file(write_gltf(tmp_path, g, data)).findings
     assert {(f.code, f.pointer) for f in found if f.severity == Severity.ERROR} == {
         ("E_REFERENCE", "/meshes/0/primitives/0/indices"),
         ("E_SCHEMA", "/meshes/0/primitives/2/mode")}
@@ -172,12 +164,12 @@ def test_structure_bounds_references_and_values(tmp_path: Path) -> None:
     for code, change in cases.items():
         g, data = quad_gltf(materials=[])
         change(g)
-        assert code in codes(write(tmp_path / code, g, data)), code
+        assert code in codes(write_gltf(tmp_path / code, g, data)), code
 
 
 def test_image_uris_may_not_escape_either(tmp_path: Path) -> None:
     g, data = quad_gltf(images=[{"uri": "../../secret.png"}, {"uri": "missing.png"}])
-    found = validate_file(write(tmp_path, g, data)).findings
+    found = validate_file(write_gltf(tmp_path, g, data)).findings
     assert {(f.code, f.pointer) for f in found} == {("E_URI_ESCAPE", "/images/0/uri"),
                                                     ("E_IO", "/images/1/uri")}
 
@@ -185,7 +177,7 @@ def test_image_uris_may_not_escape_either(tmp_path: Path) -> None:
 def test_late_cook_stage_refusals_are_findings(tmp_path: Path) -> None:
     g, data = quad_gltf(materials=[{"alphaMode": "SOMETIMES"}])
     g["meshes"][0]["primitives"][0]["material"] = 0
-    path = write(tmp_path, g, data)
+    path = write_gltf(tmp_path, g, data)
     assert "E_SCHEMA" in codes(path)
     assert "E_SCHEMA" not in codes(path, cook=False)
 
@@ -278,10 +270,10 @@ def assets(tmp_path: Path) -> dict[str, Path]:
     good = write_quad(tmp_path / "set" / "good")
     g, data = quad_gltf()
     g["meshes"][0]["primitives"][0]["mode"] = 1  # warning only
-    warn = write(tmp_path / "set" / "warn", g, data, "lines.gltf")
+    warn = write_gltf(tmp_path / "set" / "warn", g, data, "lines.gltf")
     g, data = quad_gltf()
     g["nodes"][0]["children"] = [0]
-    bad = write(tmp_path / "set" / "deep" / "bad", g, data, "bad.gltf")
+    bad = write_gltf(tmp_path / "set" / "deep" / "bad", g, data, "bad.gltf")
     cooked = tmp_path / "set" / "good.hscene"
     cooked.write_bytes(cook(good, None)[0])
     (tmp_path / "set" / "notes.txt").write_text("not an asset")
@@ -383,14 +375,14 @@ const validator = require(process.argv[2]);
 
 def _gltf_validator() -> Path:
     override = os.environ.get("HIMALAYA_GLTF_VALIDATOR")
-    pkg = Path(override) if override else REPO / "build" / "gltf-validator" / "node_modules" \
+    pkg = Path(override) if override else REPO_ROOT / "build" / "gltf-validator" / "node_modules" \
         / "gltf-validator"
     if shutil.which("node") is None:
         pytest.skip("node is not installed")
     if not (pkg / "package.json").is_file() and not override and shutil.which("npm"):
         try:
             subprocess.run(["npm", "install", "--no-audit", "--no-fund", "--prefix",
-                            str(REPO / "build" / "gltf-validator"), "gltf-validator"],
+                            str(REPO_ROOT / "build" / "gltf-validator"), "gltf-validator"],
                            check=True, capture_output=True, timeout=180)
         except (subprocess.SubprocessError, OSError):
             pass
