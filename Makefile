@@ -33,7 +33,7 @@ bench: venv system-deps
 	$(PY) -m benchmarks.run --out build/bench
 
 fuzz: venv
-	$(PY) -m tests.fuzz_cli --cases 100000
+	$(PY) -m tests.support.fuzz --cases 100000
 
 shaders: venv
 	$(PY) -m runtime.rt_pipeline

@@ -3,7 +3,8 @@
 Cases: the largest corpus primitives that have an oracle entry, and a synthetic grid of 1M
 triangles (100k with --quick). Per case and method: corners/s (best of a few runs) and the
 angle to the reference tangent (99.9th percentile, median, max; the reference's xyz projected
-onto the plane of the unit normal, as in tests/test_tangent_oracle.py) plus the fraction of
+onto the plane of the unit normal, as tests/test_tangent_oracle.py asserts it, with the same
+`tests.support.tangent_oracle.compare`) plus the fraction of
 corners whose handedness differs. For the corpus the reference is the oracle; for the
 synthetic mesh it is the peer run below.
 
@@ -21,7 +22,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,12 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from cooker.tangents import corner_tangents
+from tests.support import gltf_reference as gr
+from tests.support import tangent_oracle as oracle
+from tests.support.meshes import plane_grid
+from tests.support.paths import REPO_ROOT
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-NODE_DIR = REPO / "build" / "bench" / "node"
+NODE_DIR = REPO_ROOT / "build" / "bench" / "node"
 PEER_VERSION = "1.1.1"
-DEFAULT = np.array([1.0, 0.0, 0.0, 1.0], dtype=np.float32)
 
 _PEER_JS = r"""
 const fs = require('fs');
@@ -91,19 +92,12 @@ def run_peer(module: Path, p, n, uv, reps: int) -> tuple[np.ndarray, float] | No
 
 
 def _angles(tan: np.ndarray, ref: np.ndarray, normals: np.ndarray) -> dict:
-    ok = (np.linalg.norm(ref[:, :3], axis=1) > 0.5) & ~np.all(ref == DEFAULT, axis=1)
-    nu = normals.astype(np.float64)
-    nu /= np.maximum(np.linalg.norm(nu, axis=1, keepdims=True), 1e-300)
-    r = ref[:, :3].astype(np.float64)
-    r = r - nu * np.sum(nu * r, axis=1, keepdims=True)
-    a = tan[ok, :3].astype(np.float64)
-    ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, r[ok]), axis=1),
-                                np.sum(a * r[ok], axis=1)))
+    fig = oracle.compare(tan, ref, normals)
+    ang = fig["angles"]
     if ang.size == 0:
         return dict(p999_deg=0.0, median_deg=0.0, max_deg=0.0, sign_mismatch=0.0)
     return dict(p999_deg=float(np.percentile(ang, 99.9)), median_deg=float(np.median(ang)),
-                max_deg=float(ang.max()),
-                sign_mismatch=float(np.mean(tan[ok, 3] != ref[ok, 3])))
+                max_deg=float(ang.max()), sign_mismatch=fig["sign_mismatch"] / fig["compared"])
 
 
 def _time(fn, reps: int) -> tuple[float, object]:
@@ -117,35 +111,23 @@ def _time(fn, reps: int) -> tuple[float, object]:
 
 def _corpus_cases(limit: int) -> list[dict]:
     """The `limit` largest oracle primitives, decoded by the tests' independent reader."""
-    oracle = SHARED / "oracle" / "tangents"
-    if not oracle.is_dir():
-        return []
-    if str(REPO) not in sys.path:
-        sys.path.insert(0, str(REPO))
-    from tests import gltf_reference as gr
-
     sizes = []
-    for npz in sorted(oracle.rglob("*.npz")):
+    for npz in oracle.oracle_files():
         with np.load(npz) as d:
-            for k in d.files:
-                if not k.endswith("_seconds"):
-                    sizes.append((d[k].shape[0], npz, k))
+            for key, _, _ in oracle.primitive_keys(d):
+                sizes.append((d[key].shape[0], npz, key))
     sizes.sort(key=lambda s: -s[0])
     cases = []
     for _, npz, key in sizes[:limit]:
-        rel = npz.relative_to(oracle)
-        model = next((SHARED / "corpus" / rel.with_suffix(e) for e in (".gltf", ".glb")
-                      if (SHARED / "corpus" / rel.with_suffix(e)).is_file()), None)
+        model = oracle.model_path(npz)
         if model is None:
             continue
         doc = gr.load(model)
         m, p = map(int, key[1:].split("_p"))
-        attrs = doc.gltf["meshes"][m]["primitives"][p]["attributes"]
-        tri = gr.triangle_indices(doc, m, p).reshape(-1)
-        pos, nrm, uv = (gr.as_float32(doc, attrs[a])[tri]
-                        for a in ("POSITION", "NORMAL", "TEXCOORD_0"))
+        pos, nrm, uv = (oracle.corners(doc, m, p, a) for a in ("POSITION", "NORMAL", "TEXCOORD_0"))
         with np.load(npz) as d:
             ref = d[key]
+        rel = npz.relative_to(oracle.ORACLE_DIR)
         cases.append(dict(name=f"{rel.with_suffix('')}:{key}", p=pos, n=nrm, uv=uv, ref=ref))
     return cases
 
@@ -154,8 +136,8 @@ def _synthetic(n_tris: int) -> dict:
     """A wavy height-field grid with smooth normals and a mirrored-u seam, n_tris triangles."""
     nx = int(np.sqrt(n_tris / 2) * 1.414)
     ny = max(1, n_tris // (2 * nx))
-    xs, ys = np.meshgrid(np.linspace(0, 1, nx + 1), np.linspace(0, 1, ny + 1), indexing="xy")
-    x, y = xs.ravel(), ys.ravel()
+    grid, tris = plane_grid(nx, ny, size=(1.0, 1.0))
+    x, y = grid[:, 0], grid[:, 1]
     z = 0.05 * np.sin(9 * x) * np.cos(7 * y)
     v = np.stack([x, y, z], 1)
     dzdx = 0.45 * np.cos(9 * x) * np.cos(7 * y)
@@ -163,9 +145,7 @@ def _synthetic(n_tris: int) -> dict:
     nrm = np.stack([-dzdx, -dzdy, np.ones_like(x)], 1)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     uvs = np.stack([np.abs(x - 0.5) * 4, y * 2], 1)
-    i = (np.arange(nx)[None, :] + (nx + 1) * np.arange(ny)[:, None]).ravel()
-    tris = np.concatenate([np.stack([i, i + 1, i + nx + 2], 1),
-                           np.stack([i, i + nx + 2, i + nx + 1], 1)]).reshape(-1)
+    tris = tris.reshape(-1)
     return dict(name=f"synthetic grid {len(tris) // 3} triangles", p=v[tris].astype(np.float32),
                 n=nrm[tris].astype(np.float32), uv=uvs[tris].astype(np.float32), ref=None)
 

@@ -21,9 +21,9 @@ import numpy as np
 from cooker import normals as nm
 from cooker import repair, uv_atlas
 from cooker.uv_atlas import AtlasOptions
-
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-CORPUS = REPO_ROOT.parent / "shared" / "corpus"
+from tests.support import gltf_reference as ref
+from tests.support.meshes import uv_sphere
+from tests.support.paths import CORPUS_DIR
 
 PRESETS: dict[str, AtlasOptions] = {
     "default": AtlasOptions(),
@@ -46,28 +46,15 @@ QUICK_CORPUS = ("Avocado", "Duck")
 def lumpy_sphere(triangles: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Closed genus-0 surface with low-frequency bumps: needs seams, charts of varied size."""
     n_lat = max(4, int(np.sqrt(triangles / 4)))
-    n_lon = 2 * n_lat
-    th = np.linspace(0, np.pi, n_lat + 1)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
-    t, p = np.meshgrid(th, ph, indexing="ij")
     rng = np.random.default_rng(seed)
     k = rng.integers(1, 6, size=(6, 2))
-    bump = sum(
-        0.08 * np.sin(a * t) * np.cos(b * p + s) for (a, b), s in zip(k, range(6), strict=True)
-    )
-    r = 1.0 + bump
-    ring = np.stack([r * np.sin(t) * np.cos(p), r * np.sin(t) * np.sin(p), r * np.cos(t)], -1)
-    pos = np.vstack([[0, 0, 1], ring.reshape(-1, 3), [0, 0, -1]]).astype(np.float32)
-    row = 1 + np.arange(n_lat - 1)[:, None] * n_lon
-    j = np.arange(n_lon)[None, :]
-    a, b = row + j, row + (j + 1) % n_lon
-    quads = [
-        np.c_[a[:-1].ravel(), a[1:].ravel(), b[1:].ravel()],
-        np.c_[a[:-1].ravel(), b[1:].ravel(), b[:-1].ravel()],
-    ]
-    top = np.c_[np.zeros(n_lon, int), a[0], b[0]]
-    bottom = np.c_[np.full(n_lon, len(pos) - 1), b[-1], a[-1]]
-    return pos, np.vstack([top, *quads, bottom]).astype(np.uint32)
+
+    def radius(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return 1.0 + sum(
+            0.08 * np.sin(a * t) * np.cos(b * p + s) for (a, b), s in zip(k, range(6), strict=True)
+        )
+
+    return uv_sphere(n_lat, 2 * n_lat, radius)
 
 
 def dirty(pos: np.ndarray, tri: np.ndarray, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -83,13 +70,9 @@ def dirty(pos: np.ndarray, tri: np.ndarray, seed: int = 1) -> tuple[np.ndarray, 
 def load_corpus_mesh(name: str) -> list[tuple[np.ndarray, np.ndarray]] | None:
     """All triangle primitives of one glTF mesh as (positions, indices), or None if absent."""
     main, mesh = CORPUS_MESHES[name]
-    path = CORPUS / main
+    path = CORPUS_DIR / main
     if not path.is_file():
         return None
-    if str(REPO_ROOT) not in sys.path:
-        sys.path.insert(0, str(REPO_ROOT))
-    from tests import gltf_reference as ref
-
     doc = ref.load(path)
     prims = []
     for k, prim in enumerate(doc.gltf["meshes"][mesh]["primitives"]):

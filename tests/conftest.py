@@ -1,4 +1,5 @@
-"""Shared test fixtures: where the read-only shared data lives, and the corpus as parameters.
+"""Shared test fixtures: the read-only shared data (located by `tests.support.paths`), and the
+corpus as parameters.
 
 The shared folder sits beside the repository (``../shared``) and is never copied in; every test
 that needs it skips cleanly when it is absent, so a fresh clone without it still passes.
@@ -15,21 +16,13 @@ Each entry is the manifest's dict plus ``"file"``, the absolute path of the main
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_DIR = REPO_ROOT.parent / "shared"
-CORPUS_DIR = SHARED_DIR / "corpus"
-
-# `from tests import gltf_reference` works whether pytest runs as `pytest` or `python -m pytest`.
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
-
-_COMPRESSION = {"KHR_draco_mesh_compression", "EXT_meshopt_compression"}
+from tests.support.gltf_reference import compressed
+from tests.support.paths import CORPUS_DIR, SHARED_DIR
 
 
 def _manifest() -> list[dict[str, Any]]:
@@ -42,13 +35,9 @@ def _manifest() -> list[dict[str, Any]]:
     return entries
 
 
-def is_compressed(entry: dict[str, Any]) -> bool:
-    return bool((set(entry["extensions_used"]) | set(entry["extensions_required"])) & _COMPRESSION)
-
-
 _SELECTIONS = {
     "corpus_entry": lambda e: True,
-    "positive_entry": lambda e: not e["negative"] and not is_compressed(e),
+    "positive_entry": lambda e: not e["negative"] and not compressed(e),
     "negative_entry": lambda e: e["negative"],
 }
 

@@ -16,9 +16,9 @@ from cooker import cli
 from cooker.errors import Code, CookError
 from cooker.pipeline import CookOptions, cook
 from runtime import format as fmt
-from tests.gltf_builder import GltfBuilder, quad
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.support.gltf import GltfBuilder
+from tests.support.meshes import quad
+from tests.support.paths import REPO_ROOT
 
 
 def _cook(tmp_path: Path, builder: GltfBuilder, **opts) -> runtime.Scene:
@@ -58,7 +58,7 @@ def test_fallback_tangents_are_unit_orthogonal_and_positive(tmp_path: Path) -> N
 
 
 def test_cooking_twice_gives_identical_bytes_even_under_another_hash_seed(tmp_path: Path) -> None:
-    sample = REPO / "samples" / "make_sample_scene.py"
+    sample = REPO_ROOT / "samples" / "make_sample_scene.py"
     src = tmp_path / "sample.gltf"
     subprocess.run([sys.executable, str(sample), str(src)], check=True)
     outs = []
@@ -66,7 +66,7 @@ def test_cooking_twice_gives_identical_bytes_even_under_another_hash_seed(tmp_pa
         out = tmp_path / f"out{seed}.hscene"
         env = dict(os.environ, PYTHONHASHSEED=seed)
         subprocess.run([sys.executable, "-m", "cooker.cli", "cook", str(src), "-o", str(out),
-                        "-q"], check=True, env=env, cwd=REPO)
+                        "-q"], check=True, env=env, cwd=REPO_ROOT)
         outs.append(out.read_bytes())
     assert outs[0] == outs[1]
     assert outs[0] == cook(src, None)[0]
@@ -345,17 +345,6 @@ def test_instanced_copies_follow_their_node_in_copy_order(tmp_path: Path) -> Non
     assert np.array_equal(s.instances["transform"][:, :3, 3], t)
 
 
-def _glb(doc: dict, blob: bytes) -> bytes:
-    import struct
-
-    js = json.dumps(doc).encode()
-    js += b" " * (-len(js) % 4)
-    blob += b"\0" * (-len(blob) % 4)
-    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(blob),
-                                                                        0x004E4942) + blob
-    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
-
-
 def test_input_hash_covers_each_input_byte_once(tmp_path: Path) -> None:
     """The GLB BIN chunk and data: URIs are bytes of the main file; only own files are added."""
     import base64
@@ -378,7 +367,7 @@ def test_input_hash_covers_each_input_byte_once(tmp_path: Path) -> None:
         return h.digest()
 
     glb = tmp_path / "a.glb"
-    glb.write_bytes(_glb(dict(b.doc, buffers=[{"byteLength": len(blob)}]), blob))
+    b.write_glb(glb)
     assert input_hash(gltf_io.load(glb), options) == recipe(glb.read_bytes())
 
     data = tmp_path / "b.gltf"

@@ -1,7 +1,7 @@
 """Every corpus model cooks, and what comes out matches an independent reading of the glTF.
 
-The expected numbers come from `tests/gltf_reference.py`, which shares no code with the cooker:
-triangles (plus dropped degenerates) equal the source's, one instance per (node, triangle
+The expected numbers come from `tests/support/gltf_reference.py`, which shares no code with the
+cooker: triangles (plus dropped degenerates) equal the source's, one instance per (node, triangle
 primitive) placement in traversal order with the same world matrix, and each mesh holds the
 source primitive's triangles bit for bit in local space, corner order kept, only reordered.
 Negative models fail with exit code 1 and leave no file behind.
@@ -28,9 +28,8 @@ import pytest
 import runtime
 from cooker import cli
 from runtime import format as fmt
-from tests import gltf_reference as ref
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
+from tests.support import gltf_reference as ref
+from tests.support.paths import REPO_ROOT
 
 
 @dataclass

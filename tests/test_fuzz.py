@@ -1,7 +1,7 @@
 """The fuzzer's contract as a test: 10^4 mutated inputs, every one a success or a coded error.
 
-`make fuzz` runs 10^5 cases through the same harness (tests/fuzz_cli.py). The case set is fixed
-(seed 1) so a failure here reproduces with `python -m tests.fuzz_cli --replay ID`.
+`make fuzz` runs 10^5 cases through the same harness (tests/support/fuzz.py). The case set is
+fixed (seed 1) so a failure here reproduces with `python -m tests.support.fuzz --replay ID`.
 """
 
 from __future__ import annotations
@@ -10,21 +10,21 @@ from pathlib import Path
 
 import pytest
 
-from tests import fuzz_cli
+from tests.support import fuzz
 
 CASES = 10_000
 
 
 @pytest.fixture(scope="module")
 def corpus(corpus_dir: Path) -> Path:
-    if not all((corpus_dir / rel).is_file() for rel in fuzz_cli.SEEDS):
+    if not all((corpus_dir / rel).is_file() for rel in fuzz.SEEDS):
         pytest.skip("fuzz seed files missing from the corpus")
     return corpus_dir
 
 
 @pytest.mark.slow
 def test_ten_thousand_mutations_end_in_success_or_coded_error(corpus: Path) -> None:
-    result = fuzz_cli.fuzz(CASES, seed=1, workers=2, corpus=corpus, time_limit=10.0)
+    result = fuzz.fuzz(CASES, seed=1, workers=2, corpus=corpus, time_limit=10.0)
     print(result.report())
     assert result.cases == CASES and sum(result.outcomes.values()) == CASES
     assert result.bad == 0, result.report()
@@ -45,21 +45,21 @@ def test_harness_reports_an_uncaught_exception_as_a_crash(corpus: Path, tmp_path
     """The harness must be able to fail: a cooker that raises anything but CookError."""
     import cooker.pipeline
 
-    ws = fuzz_cli.make_workspace(corpus, tmp_path)
+    ws = fuzz.make_workspace(corpus, tmp_path)
 
     def broken(*args: object, **kwargs: object) -> None:
         raise KeyError("boom")
 
     monkeypatch.setattr(cooker.pipeline, "cook", broken)
-    case = next(i for i in range(1000) if fuzz_cli.make_case(ws, 1, i)["target"] == "cook")
-    outcome, _, detail = fuzz_cli.run_case(ws, 1, case)
+    case = next(i for i in range(1000) if fuzz.make_case(ws, 1, i)["target"] == "cook")
+    outcome, _, detail = fuzz.run_case(ws, 1, case)
     assert outcome == "CRASH cook:KeyError" and "boom" in detail
 
 
 def test_cases_are_reproducible(corpus: Path, tmp_path: Path) -> None:
-    ws = fuzz_cli.make_workspace(corpus, tmp_path)
+    ws = fuzz.make_workspace(corpus, tmp_path)
     for i in range(50):
-        a, b = fuzz_cli.make_case(ws, 7, i), fuzz_cli.make_case(ws, 7, i)
+        a, b = fuzz.make_case(ws, 7, i), fuzz.make_case(ws, 7, i)
         assert a == b
 
 
@@ -68,14 +68,14 @@ def test_crc_fixup_makes_a_rewritten_scene_pass_the_checksums(corpus: Path,
     """Rewrites must get past the CRCs to reach the range checks behind them."""
     import runtime
 
-    ws = fuzz_cli.make_workspace(corpus, tmp_path)
+    ws = fuzz.make_workspace(corpus, tmp_path)
     data = bytearray(ws.scenes["Box/Box.gltf"])
     data[-1] ^= 0x20  # inside the metadata JSON: a different but valid character
     path = tmp_path / "x.hscene"
     path.write_bytes(bytes(data))
     with pytest.raises(runtime.SceneFormatError, match="checksum"):
         runtime.open(path)
-    path.write_bytes(fuzz_cli.fix_scene_crcs(bytes(data)))
+    path.write_bytes(fuzz.fix_scene_crcs(bytes(data)))
     with pytest.raises(runtime.SceneFormatError) as exc:
         runtime.open(path)
     assert "checksum" not in str(exc.value)

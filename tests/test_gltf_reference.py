@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tests import gltf_reference as ref
+from tests.support import gltf_reference as ref
+from tests.support.gltf import glb_bytes
 
 # ---------------------------------------------------------------------------------------------
 # Hand-built files
@@ -59,13 +60,8 @@ def _synthetic(tmp_path: Path, container: str) -> Path:
     gltf: dict[str, Any] = {"asset": {"version": "2.0"}, "bufferViews": views,
                             "accessors": accessors, "buffers": [{"byteLength": len(blob)}]}
     if container == "glb":
-        js = json.dumps(gltf).encode()
-        js += b" " * (-len(js) % 4)
-        blob += b"\0" * (-len(blob) % 4)
-        body = (struct.pack("<II", len(js), 0x4E4F534A) + js
-                + struct.pack("<II", len(blob), 0x004E4942) + bytes(blob))
         path = tmp_path / "s.glb"
-        path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
+        path.write_bytes(glb_bytes(gltf, bytes(blob)))
         return path
     if container == "data-uri":
         gltf["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"

@@ -7,26 +7,7 @@ import pymeshlab
 import pytest
 
 from cooker.normals import flat_normals, smooth_normals, weld_by_position
-
-
-def uv_sphere(n_lat: int = 16, n_lon: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """Welded UV sphere (poles shared), outward winding."""
-    th = np.linspace(0, np.pi, n_lat + 1)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, n_lon, endpoint=False)
-    t, p = np.meshgrid(th, ph, indexing="ij")
-    ring = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
-    pos = np.vstack([[0, 0, 1], ring, [0, 0, -1]]).astype(np.float32)
-    r = 1 + np.arange(n_lat - 1)[:, None] * n_lon
-    j = np.arange(n_lon)[None, :]
-    a, b = r + j, r + (j + 1) % n_lon
-    quads = [
-        np.c_[a[:-1].ravel(), a[1:].ravel(), b[1:].ravel()],
-        np.c_[a[:-1].ravel(), b[1:].ravel(), b[:-1].ravel()],
-    ]
-    top = np.c_[np.zeros(n_lon, int), a[0], b[0]]
-    south = len(pos) - 1
-    bottom = np.c_[np.full(n_lon, south), b[-1], a[-1]]
-    return pos, np.vstack([top, *quads, bottom]).astype(np.uint32)
+from tests.support.meshes import plane_grid, uv_sphere
 
 
 def cube_corner(split_x: int) -> tuple[np.ndarray, np.ndarray]:
@@ -47,10 +28,8 @@ def cube_corner(split_x: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_flat_plane_gets_face_normal():
-    g = np.stack(np.meshgrid(np.arange(4), np.arange(4)), -1).reshape(-1, 2)
-    pos = np.c_[g, np.zeros(16)].astype(np.float32)
-    i = (np.arange(3)[:, None] * 4 + np.arange(3)).ravel()
-    tri = np.r_[np.c_[i, i + 1, i + 5], np.c_[i, i + 5, i + 4]].astype(np.uint32)
+    vertices, triangles = plane_grid(3)
+    pos, tri = vertices.astype(np.float32), triangles.astype(np.uint32)
     n = smooth_normals(pos, tri)
     assert n.dtype == np.float32 and n.shape == (16, 3)
     np.testing.assert_allclose(n, np.tile([0, 0, 1], (16, 1)), atol=1e-7)

@@ -15,7 +15,7 @@ from cooker.pipeline import CookOptions, cook
 from cooker.prepare import PrepareOptions
 from cooker.uv_atlas import AtlasOptions
 from cooker.vertices import VertexOptions
-from tests.gltf_builder import GltfBuilder
+from tests.support.gltf import GltfBuilder
 
 SMALL_ATLAS = AtlasOptions(resolution=256)
 

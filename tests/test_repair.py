@@ -9,18 +9,14 @@ import pymeshlab
 import pytest
 
 from cooker.repair import CHANGES_TRIANGLES, STEPS, RepairOptions, repair_primitive, run_steps
+from tests.support.meshes import height_field
 
 ALL_STEPS = STEPS["full"]
 
 
 def grid(n: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Height field z = sin(x): manifold, consistently wound (+z up), collinear along y."""
-    g = np.stack(np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"), -1)
-    g = g.reshape(-1, 2).astype(np.float64)
-    pos = np.c_[g, 0.3 * np.sin(g[:, 0])].astype(np.float32)
-    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
-    tri = np.r_[np.c_[i, i + n + 1, i + 1], np.c_[i + 1, i + n + 1, i + n + 2]]
-    return pos, tri.astype(np.int64)
+    return height_field(n, lambda x, y: 0.3 * np.sin(x))
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """Bad input cannot escape, exhaust or corrupt: URIs, limits, node graphs, cooked-file integrity,
 and outputs that survive a SIGKILL or a failed cook.
 
-Self-contained: every asset is written here (a quad with normals, in an external or embedded
-buffer), so these run without the shared corpus.
+Self-contained: every asset is written here (`tests.support.gltf`'s quad grid with normals, in
+an external or embedded buffer), so these run without the shared corpus.
 """
 
 from __future__ import annotations
@@ -14,12 +14,10 @@ import os
 import random
 import signal
 import statistics
-import struct
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 import runtime
@@ -27,52 +25,8 @@ from cooker.cli import main as cli_main
 from cooker.errors import Code, CookError
 from cooker.gltf_io import Limits, load
 from cooker.pipeline import CookOptions, cook
-from cooker.writer import write_atomic
-
-
-def quad_buffer(n: int = 1) -> tuple[bytes, int, int]:
-    """n x n grid of quads in the z=0 plane: (bytes, vertex count, index count)."""
-    k = n + 1
-    xs, ys = np.meshgrid(np.arange(k, dtype=np.float32), np.arange(k, dtype=np.float32))
-    pos = np.stack([xs.ravel(), ys.ravel(), np.zeros(k * k, np.float32)], axis=1)
-    nrm = np.tile(np.array([0, 0, 1], np.float32), (k * k, 1))
-    i, j = np.meshgrid(np.arange(n), np.arange(n))
-    a = (j * k + i).ravel()
-    tri = np.stack([a, a + 1, a + k + 1, a, a + k + 1, a + k], axis=1).astype(np.uint32)
-    return pos.tobytes() + nrm.tobytes() + tri.tobytes(), k * k, tri.size
-
-
-def quad_gltf(uri: str | None = "quad.bin", n: int = 1, **extra: Any) -> tuple[dict, bytes]:
-    data, nv, ni = quad_buffer(n)
-    g: dict[str, Any] = {
-        "asset": {"version": "2.0"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0}],
-        "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1}, "indices": 2}]}],
-        "buffers": [{"byteLength": len(data)}],
-        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": nv * 12},
-                        {"buffer": 0, "byteOffset": nv * 12, "byteLength": nv * 12},
-                        {"buffer": 0, "byteOffset": nv * 24, "byteLength": ni * 4}],
-        "accessors": [
-            {"bufferView": 0, "componentType": 5126, "count": nv, "type": "VEC3",
-             "min": [0, 0, 0], "max": [n, n, 0]},
-            {"bufferView": 1, "componentType": 5126, "count": nv, "type": "VEC3"},
-            {"bufferView": 2, "componentType": 5125, "count": ni, "type": "SCALAR"}],
-    }
-    if uri is not None:
-        g["buffers"][0]["uri"] = uri
-    g.update(extra)
-    return g, data
-
-
-def write_quad(folder: Path, uri: str = "quad.bin", name: str = "quad.gltf", n: int = 1,
-               **extra: Any) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    g, data = quad_gltf(uri, n, **extra)
-    (folder / "quad.bin").write_bytes(data)
-    (folder / name).write_text(json.dumps(g))
-    return folder / name
+from runtime.atomic import write_atomic
+from tests.support.gltf import glb_bytes, quad_buffer, quad_gltf, write_gltf, write_quad
 
 
 def cook_error(path: Path, limits: Limits | None = None) -> CookError:
@@ -138,9 +92,7 @@ def test_data_uri_longer_than_byte_length_is_refused(tmp_path: Path) -> None:
 def test_buffer_byte_length_over_the_limit_is_refused_before_reading(tmp_path: Path) -> None:
     g, data = quad_gltf()
     g["buffers"][0]["byteLength"] = 1 << 40  # a terabyte, declared
-    (tmp_path / "quad.bin").write_bytes(data)
-    path = tmp_path / "huge.gltf"
-    path.write_text(json.dumps(g))
+    path = write_gltf(tmp_path, g, data, "huge.gltf")
     err = cook_error(path)
     assert err.code == Code.LIMIT and err.pointer == "/buffers/0/byteLength"
 
@@ -149,21 +101,15 @@ def test_declared_sizes_larger_than_the_data_are_refused(tmp_path: Path) -> None
     g, data = quad_gltf()
     for acc in g["accessors"][:2]:
         acc["count"] = 1 << 25  # under the element limit, far over the view
-    (tmp_path / "quad.bin").write_bytes(data)
-    path = tmp_path / "count.gltf"
-    path.write_text(json.dumps(g))
+    path = write_gltf(tmp_path, g, data, "count.gltf")
     err = cook_error(path)
     assert err.code == Code.BUFFER_BOUNDS and err.pointer == "/accessors/0"
 
 
 def test_glb_chunk_length_past_the_file_end_is_refused(tmp_path: Path) -> None:
     g, data = quad_gltf(None)
-    js = json.dumps(g).encode()
-    js += b" " * (-len(js) % 4)
-    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack(
-        "<II", len(data) + 1024, 0x004E4942) + data
     path = tmp_path / "bad.glb"
-    path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
+    path.write_bytes(glb_bytes(g, data, bin_chunk_length=len(data) + 1024))
     assert cook_error(path).code == Code.GLB_INVALID
 
 
@@ -192,9 +138,7 @@ def test_zero_filled_accessor_is_bounded_by_the_element_limit(tmp_path: Path) ->
     for acc in g["accessors"][:2]:
         del acc["bufferView"]
         acc["count"] = 1 << 30
-    (tmp_path / "quad.bin").write_bytes(data)
-    path = tmp_path / "zeros.gltf"
-    path.write_text(json.dumps(g))
+    path = write_gltf(tmp_path, g, data, "zeros.gltf")
     err = cook_error(path)
     assert err.code == Code.LIMIT and err.pointer == "/accessors/0/count"
 

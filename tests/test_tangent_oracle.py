@@ -2,9 +2,10 @@
 
 The oracle (../shared/oracle/tangents, see its README) holds, per public corpus primitive, the
 npm `mikktspace` 1.1.1 (a WebAssembly build of the reference) result on unwelded corners in
-source order, glTF sign convention. Corners are decoded here by tests/gltf_reference.py, an
-independent reader that imports nothing from `cooker`, with normals exactly as the file
-stores them (the oracle was made that way), and fed to cooker.tangents.corner_tangents.
+source order, glTF sign convention. Corners are decoded here by
+tests/support/gltf_reference.py, an independent reader that imports nothing from `cooker`, with
+normals exactly as the file stores them (the oracle was made that way), and fed to
+cooker.tangents.corner_tangents.
 
 Compared per corner whose reference tangent is non-degenerate (|xyz| > 0.5 and not the
 reference's untouched default (1, 0, 0, +1)):
@@ -28,80 +29,36 @@ import pytest
 
 from cooker import mikktspace
 from cooker.tangents import corner_tangents_with_stats
-from tests import gltf_reference as gr
-from tests.conftest import CORPUS_DIR, SHARED_DIR
-
-ORACLE_DIR = SHARED_DIR / "oracle" / "tangents"
-DEFAULT = np.array([1.0, 0.0, 0.0, 1.0], dtype=np.float32)
-P999_MAX_DEG = 0.01
-
-
-def _oracle_files() -> list[Path]:
-    return sorted(ORACLE_DIR.rglob("*.npz")) if ORACLE_DIR.is_dir() else []
-
-
-def _model_path(npz: Path) -> Path | None:
-    rel = npz.relative_to(ORACLE_DIR)
-    for ext in (".gltf", ".glb"):
-        cand = CORPUS_DIR / rel.with_suffix(ext)
-        if cand.is_file():
-            return cand
-    return None
-
-
-def _primitive_keys(data) -> list[tuple[str, int, int]]:
-    keys = []
-    for k in data.files:
-        if k.endswith("_seconds"):
-            continue
-        m, p = k[1:].split("_p")
-        keys.append((k, int(m), int(p)))
-    return keys
-
-
-def _corners(doc: gr.Document, mesh: int, prim: int, attr: str) -> np.ndarray:
-    a = doc.gltf["meshes"][mesh]["primitives"][prim]["attributes"][attr]
-    tri = gr.triangle_indices(doc, mesh, prim).reshape(-1)
-    return gr.as_float32(doc, a)[tri]
-
-
-def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle between row vectors, well conditioned near zero (atan2 of |a x b| and a . b)."""
-    a = a.astype(np.float64)
-    b = b.astype(np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1),
-                                 np.sum(a * b, axis=1)))
-
-
-def compare_primitive(tan: np.ndarray, ref: np.ndarray, normals: np.ndarray) -> dict:
-    """Per-primitive figures of our (C, 4) tangents against the reference's (C, 4)."""
-    ref_ok = (np.linalg.norm(ref[:, :3], axis=1) > 0.5) & ~np.all(ref == DEFAULT, axis=1)
-    n = normals.astype(np.float64)
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    r = ref[:, :3].astype(np.float64)
-    r_plane = r - n * np.sum(n * r, axis=1, keepdims=True)
-    ang = angle_deg(tan[ref_ok, :3], r_plane[ref_ok])
-    raw = angle_deg(tan[ref_ok, :3], r[ref_ok])
-    return dict(corners=int(ref.shape[0]), compared=int(ref_ok.sum()), angles=ang, raw=raw,
-                sign_mismatch=int(np.sum(tan[ref_ok, 3] != ref[ref_ok, 3])))
+from tests.support import gltf_reference as gr
+from tests.support.metrics import angle_deg
+from tests.support.tangent_oracle import (
+    ORACLE_DIR,
+    P999_MAX_DEG,
+    compare,
+    corners,
+    defined,
+    model_path,
+    oracle_files,
+    primitive_keys,
+)
 
 
 @pytest.mark.skipif(not ORACLE_DIR.is_dir(), reason="../shared/oracle/tangents absent")
-@pytest.mark.parametrize("npz", _oracle_files(), ids=lambda p: str(p.relative_to(ORACLE_DIR)))
+@pytest.mark.parametrize("npz", oracle_files(), ids=lambda p: str(p.relative_to(ORACLE_DIR)))
 def test_mikktspace_matches_reference_per_corner(npz: Path) -> None:
-    model = _model_path(npz)
+    model = model_path(npz)
     assert model is not None, f"no corpus model for {npz}"
     doc = gr.load(model)
     data = np.load(npz)
-    if not _primitive_keys(data):
+    if not primitive_keys(data):
         pytest.skip("the oracle has no primitive with POSITION, NORMAL and TEXCOORD_0 here")
     angles, raws, compared, mismatched, fell_back_wrongly = [], [], 0, 0, 0
-    for key, m, p in _primitive_keys(data):
-        pos, nrm, uv = (_corners(doc, m, p, a) for a in ("POSITION", "NORMAL", "TEXCOORD_0"))
+    for key, m, p in primitive_keys(data):
+        pos, nrm, uv = (corners(doc, m, p, a) for a in ("POSITION", "NORMAL", "TEXCOORD_0"))
         ref = data[key]
         assert ref.shape == (pos.shape[0], 4), f"{key}: oracle has {ref.shape}, decoded {pos.shape}"
         tan, stats = corner_tangents_with_stats(pos, nrm, uv, "mikktspace")
-        fig = compare_primitive(tan, ref, nrm)
+        fig = compare(tan, ref, nrm)
         angles.append(fig["angles"])
         raws.append(fig["raw"])
         compared += fig["compared"]
@@ -110,8 +67,7 @@ def test_mikktspace_matches_reference_per_corner(npz: Path) -> None:
         # reference produced a tangent must never be one of them.
         produced = mikktspace.generate(pos, nrm, uv).valid
         assert stats.fallback_corners == int(np.sum(~produced))
-        ref_ok = (np.linalg.norm(ref[:, :3], axis=1) > 0.5) & ~np.all(ref == DEFAULT, axis=1)
-        fell_back_wrongly += int(np.sum(~produced & ref_ok))
+        fell_back_wrongly += int(np.sum(~produced & defined(ref)))
     ang = np.concatenate(angles) if angles else np.zeros(0)
     raw = np.concatenate(raws) if raws else np.zeros(0)
     p999 = float(np.percentile(ang, 99.9)) if ang.size else 0.0
@@ -127,8 +83,8 @@ def test_mikktspace_matches_reference_per_corner(npz: Path) -> None:
 
 def _authored_cases() -> list[Path]:
     out = []
-    for npz in _oracle_files():
-        model = _model_path(npz)
+    for npz in oracle_files():
+        model = model_path(npz)
         if model is None:
             continue
         gltf = gr.load(model).gltf
@@ -145,16 +101,16 @@ def test_authored_tangents_reported_against_reference(npz: Path) -> None:
 
     Fails only if the authored data cannot be lined up with the oracle corner for corner.
     """
-    doc = gr.load(_model_path(npz))
+    doc = gr.load(model_path(npz))
     data = np.load(npz)
     lines = []
-    for key, m, p in _primitive_keys(data):
+    for key, m, p in primitive_keys(data):
         if "TANGENT" not in doc.gltf["meshes"][m]["primitives"][p]["attributes"]:
             continue
-        authored = _corners(doc, m, p, "TANGENT")
+        authored = corners(doc, m, p, "TANGENT")
         ref = data[key]
         assert authored.shape == ref.shape, f"{key}: authored {authored.shape} vs {ref.shape}"
-        ok = (np.linalg.norm(ref[:, :3], axis=1) > 0.5) & ~np.all(ref == DEFAULT, axis=1)
+        ok = defined(ref)
         ang = angle_deg(authored[ok, :3], ref[ok, :3])
         same = float(np.mean(np.sign(authored[ok, 3]) == ref[ok, 3])) if ok.any() else 1.0
         lines.append(f"{key}: median {np.median(ang) if ang.size else 0:.3f} deg, p99 "

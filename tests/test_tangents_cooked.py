@@ -19,27 +19,27 @@ import pytest
 import runtime
 from cooker.pipeline import CookOptions, cook
 from cooker.vertices import VertexOptions
-from tests import gltf_reference as gr
-from tests.test_tangent_oracle import (
+from tests.support import gltf_reference as gr
+from tests.support.tangent_oracle import (
     P999_MAX_DEG,
-    _corners,
-    _model_path,
-    _oracle_files,
-    _primitive_keys,
-    compare_primitive,
+    compare,
+    corners,
+    model_path,
+    oracle_files,
+    primitive_keys,
 )
 
 # Oracle files of models with no POSITION+NORMAL+TEXCOORD_0 primitive hold no key: nothing to cook.
-CASES = [p for p in _oracle_files() if _primitive_keys(np.load(p))]
+CASES = [p for p in oracle_files() if primitive_keys(np.load(p))]
 
 
 @pytest.mark.parametrize("npz", CASES, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_cooked_vertices_carry_the_reference_tangent_of_each_corner(npz: Path,
                                                                      tmp_path: Path) -> None:
-    model = _model_path(npz)
+    model = model_path(npz)
     assert model is not None
     data = np.load(npz)
-    keys = _primitive_keys(data)
+    keys = primitive_keys(data)
     out = tmp_path / "out.hscene"
     cook(model, out, CookOptions(order="source", vertex=VertexOptions(tangents="always")))
     scene = runtime.open(out)
@@ -47,7 +47,7 @@ def test_cooked_vertices_carry_the_reference_tangent_of_each_corner(npz: Path,
     row_of = {(int(m["group_id"]), int(m["primitive"])): i for i, m in enumerate(scene.meshes)}
     angles, mismatched = [], 0
     for key, m, p in keys:
-        pos, nrm, uv = (_corners(doc, m, p, a) for a in ("POSITION", "NORMAL", "TEXCOORD_0"))
+        pos, nrm, uv = (corners(doc, m, p, a) for a in ("POSITION", "NORMAL", "TEXCOORD_0"))
         ref = data[key]
         bits = np.concatenate([pos.view(np.uint32), nrm.view(np.uint32), uv.view(np.uint32)],
                               axis=1).reshape(-1, 3, 8)
@@ -60,7 +60,7 @@ def test_cooked_vertices_carry_the_reference_tangent_of_each_corner(npz: Path,
         cooked = scene.mesh_vertices(row)["tangent"][tris.reshape(-1)]
         # Positions prove the corner mapping before tangents are compared.
         assert np.array_equal(scene.mesh_vertices(row)["position"][tris.reshape(-1)], pos[kept])
-        fig = compare_primitive(cooked, ref[kept], nrm[kept])
+        fig = compare(cooked, ref[kept], nrm[kept])
         angles.append(fig["angles"])
         mismatched += fig["sign_mismatch"]
         t = scene.mesh_vertices(row)["tangent"]

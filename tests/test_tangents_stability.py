@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from cooker.tangents import corner_tangents, corner_tangents_with_stats
+from tests.support.meshes import plane_grid
 
 METHODS = ("mikktspace", "fast")
 
@@ -31,12 +32,7 @@ def assert_contract(tan: np.ndarray, normals: np.ndarray) -> None:
 
 def grid(nx: int, ny: int, uv_fn=None):
     """Unwelded corners of an nx * ny quad grid on z = 0 over [0,1]^2, normal +z."""
-    xs, ys = np.meshgrid(np.linspace(0, 1, nx + 1), np.linspace(0, 1, ny + 1), indexing="xy")
-    v = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
-    i = np.arange(nx)[None, :] + (nx + 1) * np.arange(ny)[:, None]
-    i = i.ravel()
-    tris = np.concatenate([np.stack([i, i + 1, i + nx + 2], 1),
-                           np.stack([i, i + nx + 2, i + nx + 1], 1)])
+    v, tris = plane_grid(nx, ny, size=(1.0, 1.0))
     p = v[tris.reshape(-1)].astype(np.float32)
     uv = (uv_fn(p) if uv_fn else p[:, :2]).astype(np.float32)
     n = np.tile(np.float32([0, 0, 1]), (p.shape[0], 1))

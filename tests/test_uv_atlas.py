@@ -10,29 +10,15 @@ import pytest
 
 from cooker import uv_atlas
 from cooker.uv_atlas import AtlasOptions, UnwrapResult, unwrap_group, unwrap_groups
+from tests.support.meshes import height_field, torus
 
 SMALL = AtlasOptions(resolution=256, padding=2)
 
 
 def bumpy_grid(n: int = 16, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    g = np.stack(np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij"), -1)
-    g = g.reshape(-1, 2).astype(np.float64) * 0.25
-    z = np.sin(2 * g[:, 0] + seed) * np.cos(3 * g[:, 1])
-    pos = np.c_[g, z].astype(np.float32)
-    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
-    tri = np.r_[np.c_[i, i + n + 1, i + 1], np.c_[i + 1, i + n + 1, i + n + 2]]
+    """An open, wavy n x n height field (a disc topologically: one chart may cover it)."""
+    pos, tri = height_field(n, lambda x, y: np.sin(2 * x + seed) * np.cos(3 * y), spacing=0.25)
     return pos, tri.astype(np.uint32)
-
-
-def torus(n: int = 24, m: int = 12) -> tuple[np.ndarray, np.ndarray]:
-    u, v = np.meshgrid(np.arange(n) * 2 * np.pi / n, np.arange(m) * 2 * np.pi / m, indexing="ij")
-    r = 1 + 0.35 * np.cos(v)
-    pos = np.stack([r * np.cos(u), r * np.sin(u), 0.35 * np.sin(v)], -1).reshape(-1, 3)
-    a = (np.arange(n)[:, None] * m + np.arange(m)[None, :]).ravel()
-    b = ((np.arange(n)[:, None] + 1) % n * m + np.arange(m)[None, :]).ravel()
-    c = (np.arange(n)[:, None] * m + (np.arange(m)[None, :] + 1) % m).ravel()
-    d = ((np.arange(n)[:, None] + 1) % n * m + (np.arange(m)[None, :] + 1) % m).ravel()
-    return pos.astype(np.float32), np.r_[np.c_[a, b, d], np.c_[a, d, c]].astype(np.uint32)
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Mutation fuzzer for the cooker, `validate` and `runtime.open`: `python -m tests.fuzz_cli`.
+"""Mutation fuzzer for the cooker, `validate` and `runtime.open`: `python -m tests.support.fuzz`.
 
 Why mutation of real files rather than random bytes: random bytes die in the JSON parser; small
 corpus files with one to three targeted mutations reach every stage (GLB container, buffers,
@@ -45,10 +45,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CORPUS = REPO_ROOT.parent / "shared" / "corpus"
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+from tests.support.gltf import glb_bytes, split_glb
+from tests.support.paths import CORPUS_DIR
+
+DEFAULT_CORPUS = CORPUS_DIR
 
 SEEDS = (
     "Box/Box.gltf",
@@ -158,26 +158,6 @@ def mutate_json(obj: dict[str, Any], rng: random.Random, n: int) -> str:
         parent[key] = _special_values(rng, parent[key])
         done.append(f"set {'/'.join(map(str, path))}={str(parent[key])[:40]}")
     return "; ".join(done)
-
-
-def split_glb(raw: bytes) -> tuple[bytes, bytes | None]:
-    _, _, _ = struct.unpack_from("<III", raw, 0)
-    jlen = struct.unpack_from("<I", raw, 12)[0]
-    json_bytes = raw[20:20 + jlen]
-    rest = 20 + ((jlen + 3) & ~3)
-    if rest + 8 <= len(raw):
-        blen = struct.unpack_from("<I", raw, rest)[0]
-        return json_bytes, raw[rest + 8:rest + 8 + blen]
-    return json_bytes, None
-
-
-def build_glb(json_bytes: bytes, bin_bytes: bytes | None) -> bytes:
-    jpad = json_bytes + b" " * (-len(json_bytes) % 4)
-    body = struct.pack("<II", len(jpad), 0x4E4F534A) + jpad
-    if bin_bytes is not None:
-        bpad = bin_bytes + b"\0" * (-len(bin_bytes) % 4)
-        body += struct.pack("<II", len(bpad), 0x004E4942) + bpad
-    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
 
 
 def flip_bits(data: bytes, rng: random.Random, n: int) -> bytes:
@@ -318,7 +298,7 @@ def make_case(ws: Workspace, seed: int, case_id: int) -> dict[str, Any]:
         what = "buffer poke"
         if is_glb:
             j, b = split_glb(main)
-            main = build_glb(j, poke_words(b or b"", rng, rng.randint(1, 6)))
+            main = glb_bytes(j, poke_words(b or b"", rng, rng.randint(1, 6)))
         elif ws.buffers[rel]:
             uri = rng.choice(sorted(ws.buffers[rel]))
             buffers[uri] = poke_words(ws.buffers[rel][uri], rng, rng.randint(1, 6))
@@ -341,7 +321,7 @@ def make_case(ws: Workspace, seed: int, case_id: int) -> dict[str, Any]:
             obj, b = json.loads(main), None
         what = "json " + mutate_json(obj, rng, rng.choice([1, 1, 1, 2, 3]))
         text = json.dumps(obj).encode()
-        main = build_glb(text, b) if is_glb else text
+        main = glb_bytes(text, b) if is_glb else text
     return {"target": target, "seed": rel, "what": what, "main": main, "buffers": buffers}
 
 
@@ -438,7 +418,7 @@ class FuzzResult:
         for k, n in sorted(self.outcomes.items(), key=lambda kv: (-kv[1], kv[0])):
             lines.append(f"  {n:8d}  {k}")
         for cid, outcome, detail in self.failures[:10]:
-            lines.append(f"--- {outcome} (replay: python -m tests.fuzz_cli --replay {cid})\n"
+            lines.append(f"--- {outcome} (replay: python -m tests.support.fuzz --replay {cid})\n"
                          f"{detail}")
         return "\n".join(lines)
 

@@ -1,0 +1,23 @@
+"""Code the tests and benchmarks share: glTF writing, an independent glTF reader, mesh
+generators, error metrics, the tangent oracle's files and the mutation fuzzer.
+
+Why a package here: each helper is written once and imported from one place, so no test module
+imports another (a test file holds tests and the helpers only it needs). Benchmarks import it as
+`tests.support` too: importing it loads neither a test module nor `conftest.py`, and nothing in
+it imports pytest, so `python -m benchmarks.run` measures with the very generators and metrics the
+tests assert with. It stays under `tests/` because it is test code: it writes invalid glTF on
+purpose, and the installed packages (`cooker`, `runtime`) must never depend on it.
+
+Modules:
+
+* `paths`: where the repository and the read-only shared data (corpus, oracle) live.
+* `gltf`: a glTF builder from numpy arrays that writes `.gltf` + `.bin` or `.glb`, the GLB
+  container packer and splitter, and the hand-laid quad asset of the security and validate tests.
+* `gltf_reference`: the independent glTF reader the cooker is measured against (imports nothing
+  from `cooker`).
+* `meshes`: parametric meshes (quad, plane grid, height field, torus, UV sphere, cylinder band).
+* `metrics`: error measures (angle between vectors, tangents against a reference).
+* `tangent_oracle`: the files of the reference MikkTSpace output and how to line them up with
+  the corpus.
+* `fuzz`: the mutation fuzzer run by `make fuzz` (`python -m tests.support.fuzz`).
+"""
