@@ -21,9 +21,9 @@ import numpy as np
 
 from runtime import format as fmt
 
+from .group_rows import group_rows
 from .order import morton_order
 from .scene_graph import Placements
-from .weld import unique_rows
 
 
 class SceneLimitError(ValueError):
@@ -133,8 +133,8 @@ def _tlas_instances(placements: Placements, world32: np.ndarray, groups: np.ndar
     key = np.zeros(cand.shape[0], dtype=[("group", "<u8"), ("m", "<f4", (3, 4))])
     key["group"] = group[cand]
     key["m"] = world32[cand, :3, :]
-    first, _ = unique_rows(key)
-    keep = cand[np.sort(first)]  # first occurrence of each (group, transform), traversal order
+    first, _ = group_rows(key)
+    keep = cand[first]  # first occurrence of each (group, transform), traversal order
     stats.tlas_duplicates_dropped = int(cand.shape[0] - keep.shape[0])
 
     g = group[keep]
@@ -154,9 +154,8 @@ def _tlas_instances(placements: Placements, world32: np.ndarray, groups: np.ndar
 
     tlas = np.zeros(g.shape[0], dtype=fmt.TLAS_INSTANCE_DTYPE)
     tlas["transform"] = m[:, :3, :]
-    custom = groups["first_geometry"][g].astype(np.uint32)
-    tlas["custom_index_mask"] = custom | np.uint32(0xFF << 24)
-    tlas["sbt_offset_flags"] = (flags.astype(np.uint32) << np.uint32(24))
+    tlas["custom_index_mask"], tlas["sbt_offset_flags"] = fmt.pack_tlas_words(
+        groups["first_geometry"][g], fmt.MAX_BYTE_FIELD, 0, flags)
     tlas["group_id"] = g
     stats.tlas_instances = int(tlas.shape[0])
     return tlas

@@ -62,6 +62,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .group_rows import group_rows
+
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 DEFAULT_ANGULAR_THRESHOLD_DEG = 180.0
 _PAIR_CHUNK = 1 << 22  # sub-group pair evaluations per chunk (bounds temporary memory)
@@ -89,50 +91,22 @@ def _thres_cos(angular_threshold_deg: float) -> np.float32:
     return np.float32(np.cos(np.float64(rad)))
 
 
-def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
-             float_equal: bool = True) -> np.ndarray:
-    """(C,) int64 vertex id per corner; equal ids iff position, normal, uv compare equal.
+def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """(C,) int64 vertex id per corner: equal iff position, normal and uv compare equal as floats.
 
-    With ``float_equal`` (the reference's rule) +0.0 and -0.0 are one value (adding +0.0 maps
-    -0 to +0) and a corner with any NaN is never equal to another; without it, equality is of
-    the exact 32 key bytes. Sort by a 64-bit hash of the 32 key
-    bytes, then compare neighbours exactly; a hash collision between different keys falls back
-    to an exact lexicographic unique.
+    The reference's rule, on the exact bytes that `cooker.group_rows` compares: adding +0.0
+    maps -0.0 to +0.0 so the two are one value, and a corner with any NaN is never equal to
+    another (it gets an id of its own, past the others).
     """
     c = positions.shape[0]
     key = np.empty((c, 8), dtype=np.float32)
     key[:, 0:3] = positions
     key[:, 3:6] = normals
     key[:, 6:8] = uvs
-    if float_equal:
-        key += np.float32(0.0)
-    words = key.view(np.uint64)  # (C, 4): two float32 per word
-    h = words[:, 0].copy()
-    mult = np.uint64(0x9E3779B97F4A7C15)
-    with np.errstate(over="ignore"):
-        for j in range(1, 5):  # four key words, then a final mix; not a loop over data
-            h *= mult
-            h ^= h >> np.uint64(31)
-            if j < 4:
-                h ^= words[:, j]
-    order = np.argsort(h)
-    # Gather whole 32-byte rows as opaque items (a fraction of the cost of a (C, 4) gather).
-    ks = key.view(np.dtype((np.void, 32))).reshape(-1)[order].view(np.uint64).reshape(-1, 4)
-    hs = h[order]
-    diff = ((ks[1:, 0] != ks[:-1, 0]) | (ks[1:, 1] != ks[:-1, 1]) | (ks[1:, 2] != ks[:-1, 2])
-            | (ks[1:, 3] != ks[:-1, 3]))
-    if np.any(diff & (hs[1:] == hs[:-1])):
-        _, inv = np.unique(words, axis=0, return_inverse=True)
-        ids = inv.reshape(-1).astype(np.int64)
-    else:
-        new = np.empty(c, dtype=bool)
-        new[:1] = True
-        new[1:] = diff
-        ids = np.empty(c, dtype=np.int64)
-        ids[order] = np.cumsum(new) - 1
+    key += np.float32(0.0)
+    ids = group_rows(key)[1]
     # Any NaN among a row's 8 floats: the row's 8 isnan bytes read as one u64 are non-zero.
-    nan = (np.isnan(key).view(np.uint64).reshape(-1) != 0) if float_equal \
-        else np.zeros(c, dtype=bool)
+    nan = np.isnan(key).view(np.uint64).reshape(-1) != 0
     if nan.any():
         ids[nan] = ids.max(initial=-1) + 1 + np.arange(int(nan.sum()))
     return ids

@@ -30,42 +30,26 @@ from __future__ import annotations
 
 import numpy as np
 
+from .group_rows import group_rows
+from .mesh_input import check_mesh
+
 _FALLBACK = np.array([0.0, 0.0, 1.0])
-
-
-def _validate(positions: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    p = np.asarray(positions)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"positions must be (V, 3), got {p.shape}")
-    if not np.isfinite(p).all():
-        raise ValueError("positions contain NaN or Inf: normals are undefined there")
-    t = np.asarray(indices).reshape(-1, 3).astype(np.int64, copy=False)
-    if t.size and (t.min() < 0 or t.max() >= p.shape[0]):
-        raise ValueError(f"indices out of range for {p.shape[0]} vertices")
-    return p, t
 
 
 def weld_by_position(positions: np.ndarray) -> tuple[np.ndarray, int]:
     """Map each vertex to a canonical id shared by all vertices at the bit-identical position.
 
-    Returns (ids (V,) int64 in 0..U-1, U). Ids are assigned in order of first appearance so the
-    mapping is deterministic and independent of the sort used.
+    Returns (ids (V,) int64 in 0..U-1, U), ids in order of first appearance (`group_rows`'s
+    numbering, so the mapping depends on the data alone). -0.0 is folded into +0.0 first.
     """
-    p = np.ascontiguousarray(np.asarray(positions, dtype=np.float32) + np.float32(0.0))
-    if p.shape[0] == 0:
-        return np.zeros(0, dtype=np.int64), 0
-    rows = p.view(np.dtype((np.void, 12))).ravel()
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
-    # Renumber unique rows by first appearance (np.unique numbers them in byte order).
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return rank[inverse.ravel()].astype(np.int64), int(order.size)
+    p = np.asarray(positions, dtype=np.float32) + np.float32(0.0)
+    first, ids = group_rows(p)
+    return ids, int(first.size)
 
 
 def face_normals(positions: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-triangle (T, 3) float64 unit normals and (T,) doubled areas; zero-area rows are zero."""
-    p, t = _validate(positions, indices)
+    p, t, _ = check_mesh(positions, indices, dtype=None)
     tri = p.astype(np.float64)[t]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = np.linalg.norm(cross, axis=1)
@@ -88,7 +72,7 @@ def _corner_angles(tri: np.ndarray) -> np.ndarray:
 
 def smooth_normals(positions: np.ndarray, indices: np.ndarray) -> np.ndarray:
     """Angle-weighted vertex normals, summed over vertices sharing a position. (V, 3) float32."""
-    p, t = _validate(positions, indices)
+    p, t, _ = check_mesh(positions, indices, dtype=None)
     v = p.shape[0]
     if v == 0:
         return np.zeros((0, 3), dtype=np.float32)
@@ -122,20 +106,16 @@ def smooth_normals(positions: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return out[ids].astype(np.float32)
 
 
-def flat_normals(
-    positions: np.ndarray, indices: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unshare every corner and give it its face normal: the glTF default for missing NORMAL.
+def flat_normals(positions: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """glTF's default for a primitive without NORMAL: every corner takes its face's normal.
 
-    Returns (vertex_map (3T,) uint32 new vertex -> source vertex, indices (T, 3) uint32 =
-    arange(3T), normals (3T, 3) float32). Degenerate triangles get +Z (they cover no pixel).
-    The caller gathers every other attribute through vertex_map; a later exact weld merges the
-    corners that ended up identical (coplanar neighbours), so no extra vertices survive.
+    Returns (normals (3T, 3) float32, one per corner in triangle order, i.e. for the unshared
+    corners ``indices.reshape(-1)``; zero_area (T,) bool). Zero-area triangles get +Z (they
+    cover no pixel). The caller unshares every other attribute the same way; a later exact weld
+    merges the corners that ended up identical (coplanar neighbours), so no extra vertices
+    survive.
     """
-    p, t = _validate(positions, indices)
-    fn, area2 = face_normals(p, t)
-    fn[area2 <= 0.0] = _FALLBACK
-    vertex_map = t.ravel().astype(np.uint32)
-    new_indices = np.arange(vertex_map.size, dtype=np.uint32).reshape(-1, 3)
-    normals = np.repeat(fn, 3, axis=0).astype(np.float32)
-    return vertex_map, new_indices, normals
+    fn, area2 = face_normals(positions, indices)
+    zero_area = area2 <= 0.0
+    fn[zero_area] = _FALLBACK
+    return np.repeat(fn.astype(np.float32), 3, axis=0), zero_area

@@ -46,6 +46,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymeshlab
 
+from .group_rows import group_rows
+from .mesh_input import check_mesh
+
 LEVELS = ("none", "basic", "full")
 
 _FILTERS: dict[str, tuple[str, dict]] = {
@@ -117,33 +120,6 @@ class RepairStats:
         return {"level": self.level, "steps": steps}
 
 
-def _vertex_classes(positions: np.ndarray, attributes: dict[str, np.ndarray]) -> np.ndarray:
-    """(V,) id equal for two vertices exactly when position and every attribute are bit-equal."""
-    if len(positions) == 0:
-        return np.zeros(0, dtype=np.int64)
-    cols = [np.ascontiguousarray(positions, dtype=np.float32).reshape(len(positions), -1)]
-    cols += [np.ascontiguousarray(a).reshape(len(positions), -1) for a in attributes.values()]
-    raw = np.concatenate([c.view(np.uint8).reshape(len(positions), -1) for c in cols], axis=1)
-    rows = np.ascontiguousarray(raw).view(np.dtype((np.void, raw.shape[1]))).ravel()
-    return np.unique(rows, return_inverse=True)[1].ravel()
-
-
-def _validate(positions, indices, attributes):
-    p = np.asarray(positions, dtype=np.float32)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"positions must be (V, 3), got {p.shape}")
-    if not np.isfinite(p).all():
-        raise ValueError("positions contain NaN or Inf: cannot repair")
-    t = np.asarray(indices).reshape(-1, 3).astype(np.int64)
-    if t.size and (t.min() < 0 or t.max() >= len(p)):
-        raise ValueError(f"indices out of range for {len(p)} vertices")
-    attrs = {k: np.asarray(v) for k, v in attributes.items()}
-    for k, v in attrs.items():
-        if v.shape[0] != len(p):
-            raise ValueError(f"attribute {k!r} has {v.shape[0]} rows for {len(p)} vertices")
-    return p, t, attrs
-
-
 def _run_filter(
     positions: np.ndarray, indices: np.ndarray, step: str
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -195,10 +171,12 @@ def run_steps(
     unknown = set(steps_to_run) - set(_FILTERS)
     if unknown:
         raise ValueError(f"unknown repair steps {sorted(unknown)}; known: {sorted(_FILTERS)}")
-    p, t, attrs = _validate(positions, indices, attributes)
+    p, t, attrs = check_mesh(positions, indices, attributes)
     vmap = np.arange(len(p), dtype=np.int64)
     fmap = np.arange(len(t), dtype=np.int64)
-    classes = _vertex_classes(p, attrs)  # classes of the *input* vertices; vmap indexes them
+    # Classes of the *input* vertices (vmap indexes them): equal iff position and every
+    # attribute are bit-equal, which is what a refused step must not merge.
+    _, classes = group_rows(p, *attrs.values())
     steps: list[StepStats] = []
     for step in steps_to_run:
         if len(t) == 0:

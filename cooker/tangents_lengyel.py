@@ -21,12 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cooker.mikktspace import weld_ids
-
-
-def weld_bits(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """(C,) int64 welded vertex id: equal iff the 32 bytes of position, normal, uv are equal."""
-    return weld_ids(positions, normals, uvs, float_equal=False)
+from cooker.group_rows import group_rows
 
 
 def lengyel_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray):
@@ -34,9 +29,10 @@ def lengyel_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray
     p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     uv = np.asarray(uvs, dtype=np.float64).reshape(-1, 2)
-    ids = weld_bits(np.asarray(positions, np.float32).reshape(-1, 3),
-                    np.asarray(normals, np.float32).reshape(-1, 3),
-                    np.asarray(uvs, np.float32).reshape(-1, 2))
+    # Welded by the exact 32 bytes of position + normal + uv (see the module invariants).
+    _, ids = group_rows(np.asarray(positions, np.float32).reshape(-1, 3),
+                        np.asarray(normals, np.float32).reshape(-1, 3),
+                        np.asarray(uvs, np.float32).reshape(-1, 2))
     nv = int(ids.max(initial=-1)) + 1
     e1 = p[1::3] - p[0::3]
     e2 = p[2::3] - p[0::3]

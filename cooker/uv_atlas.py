@@ -27,19 +27,23 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import multiprocessing
 import os
 import pathlib
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import xatlas
+
+from runtime.atomic import write_atomic
+
+from .mesh_input import check_mesh
 
 ALGORITHM_VERSION = 1
 """Bump when this module's output changes for the same input: it is part of the cache key."""
@@ -136,17 +140,11 @@ class AtlasStats:
         return d
 
 
-def _validate(primitives: Sequence[Primitive]) -> list[tuple[np.ndarray, np.ndarray]]:
+def _checked(primitives: Sequence[Primitive]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each primitive as (positions (V, 3) float32, indices (T, 3) uint32), checked."""
     out = []
     for k, (positions, indices) in enumerate(primitives):
-        p = np.ascontiguousarray(positions, dtype=np.float32)
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"primitive {k}: positions must be (V, 3), got {p.shape}")
-        if not np.isfinite(p).all():
-            raise ValueError(f"primitive {k}: positions contain NaN or Inf; cannot unwrap")
-        t = np.ascontiguousarray(indices).reshape(-1, 3)
-        if t.size and (t.min() < 0 or t.max() >= p.shape[0]):
-            raise ValueError(f"primitive {k}: indices out of range for {p.shape[0]} vertices")
+        p, t, _ = check_mesh(positions, indices, label=f"primitive {k}: ")
         out.append((p, t.astype(np.uint32)))
     return out
 
@@ -205,7 +203,7 @@ def unwrap_group(
     primitives: Sequence[Primitive], options: AtlasOptions = AtlasOptions()
 ) -> tuple[list[UnwrapResult], AtlasStats]:
     """Unwrap all primitives of one glTF mesh into one atlas. See module invariants."""
-    prims = _validate(primitives)
+    prims = _checked(primitives)
     live = [k for k, (_, t) in enumerate(prims) if t.shape[0] > 0]
     results: list[UnwrapResult | None] = [None] * len(prims)
     for k, (p, t) in enumerate(prims):
@@ -352,7 +350,7 @@ def cache_key(primitives: Sequence[Primitive], options: AtlasOptions) -> str:
     h = hashlib.sha256()
     h.update(f"himalaya-xatlas/{ALGORITHM_VERSION}/{xatlas.__version__}\n".encode())
     h.update(options.canonical().encode())
-    for p, t in _validate(primitives):
+    for p, t in _checked(primitives):
         h.update(np.array([p.shape[0], t.shape[0]], dtype="<u8").tobytes())
         h.update(p.astype("<f4").tobytes())
         h.update(t.astype("<u4").tobytes())
@@ -402,21 +400,15 @@ def _consistent(r: UnwrapResult, prim: Primitive) -> bool:
 
 
 def _cache_store(path: pathlib.Path, results: list[UnwrapResult], stats: AtlasStats) -> None:
-    """Write to a temporary file in the same folder, then rename: readers never see a torn file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write one cache entry atomically: a reader (another cook) never sees a torn file."""
     arrays = {"stats": np.frombuffer(json.dumps(stats.to_dict()).encode(), dtype=np.uint8)}
     for k, r in enumerate(results):
         arrays.update(
             {f"vm{k}": r.vertex_map, f"ix{k}": r.indices, f"uv{k}": r.uv, f"ch{k}": r.chart}
         )
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_atomic(path, buffer.getbuffer())
 
 
 def _stderr_progress(done: int, total: int) -> None:

@@ -22,7 +22,7 @@ from runtime import format as fmt
 
 from .basis import orthonormal_tangents
 from .ingest import SourcePrimitive
-from .normals import face_normals
+from .normals import flat_normals
 
 TangentMode = Literal["auto", "always", "never"]
 TangentMethod = Literal["mikktspace", "fast"]
@@ -87,7 +87,8 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
         uv1 = None if uv1 is None else uv1[corners]
         tangent_uv = None if tangent_uv is None else tangent_uv[corners]
         if flat:
-            normals = _flat_normals(positions, stats)
+            normals, zero_area = flat_normals(src.positions, src.triangles)
+            stats.zero_normals_replaced += 3 * int(np.count_nonzero(zero_area))
             tangents = None  # glTF: a provided TANGENT is ignored when normals are generated
             stats.flat_normal_primitives += 1
         else:
@@ -128,15 +129,6 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
     if uv1 is not None:
         vertices["uv1"] = uv1
     return vertices, tri
-
-
-def _flat_normals(corner_positions: np.ndarray, stats: VertexStats) -> np.ndarray:
-    """glTF's flat normals on unwelded corners (3 per triangle); zero-area faces get +Z."""
-    fn, area2 = face_normals(corner_positions, np.arange(corner_positions.shape[0]))
-    zero = area2 <= 0.0
-    fn[zero] = (0.0, 0.0, 1.0)
-    stats.zero_normals_replaced += int(zero.sum()) * 3
-    return np.repeat(fn.astype(np.float32), 3, axis=0)
 
 
 def _unit_normals(normals: np.ndarray, stats: VertexStats) -> np.ndarray:

@@ -99,14 +99,28 @@ def test_huge_coordinates_stay_finite():
     np.testing.assert_allclose(n, smooth_normals(pos, tri), atol=1e-5)
 
 
-def test_flat_normals_unshare_corners():
+def test_flat_normals_give_each_corner_its_face_normal():
     pos, tri = uv_sphere(6, 8)
-    vmap, idx, n = flat_normals(pos, tri)
-    assert np.array_equal(vmap[idx], tri)
-    p = pos[vmap[idx]].astype(np.float64)
+    n, zero_area = flat_normals(pos, tri)
+    assert n.shape == (3 * len(tri), 3) and n.dtype == np.float32
+    p = pos[tri].astype(np.float64)
     face = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    face /= np.linalg.norm(face, axis=1, keepdims=True)
-    np.testing.assert_allclose(n[idx], np.repeat(face[:, None], 3, axis=1), atol=1e-6)
+    area = np.linalg.norm(face, axis=1)
+    assert np.array_equal(zero_area, area == 0.0)
+    live = ~zero_area
+    face[live] /= area[live, None]
+    corners = n.reshape(-1, 3, 3)
+    np.testing.assert_allclose(corners[live], np.repeat(face[live][:, None], 3, axis=1),
+                               atol=1e-6)
+    assert (corners[zero_area] == (0.0, 0.0, 1.0)).all()
+
+
+def test_flat_normals_of_a_zero_area_triangle_are_plus_z():
+    pos = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], np.float32)
+    n, zero_area = flat_normals(pos, np.array([[0, 1, 2], [0, 3, 1]], np.uint32))
+    assert zero_area.tolist() == [True, False]
+    assert (n[:3] == (0.0, 0.0, 1.0)).all()
+    assert (n[3:] == (0.0, 0.0, -1.0)).all()  # the live triangle keeps its own normal
 
 
 def test_matches_pymeshlab_angle_weighted_normals():
