@@ -213,28 +213,12 @@ CHECKS = [check_counts, check_local_triangles, check_instances, check_world_boun
 # Tests
 
 
-def test_corpus_model_cooks(cooked: Cooked) -> None:
-    check_cooks(cooked)
-
-
-def test_counts_match_the_independent_reader(cooked: Cooked) -> None:
-    check_counts(cooked)
-
-
-def test_cooked_local_triangles_are_the_source_triangles_bit_exact(cooked: Cooked) -> None:
-    check_local_triangles(cooked)
-
-
-def test_instances_follow_traversal_with_source_world_matrices(cooked: Cooked) -> None:
-    check_instances(cooked)
-
-
-def test_instance_world_bounds_contain_their_geometry(cooked: Cooked) -> None:
-    check_world_bounds(cooked)
-
-
-def test_tlas_has_one_instance_per_unique_placement(cooked: Cooked) -> None:
-    check_tlas(cooked)
+@pytest.mark.parametrize("check", [check_cooks, *CHECKS], ids=lambda f: f.__name__)
+def test_corpus_model_matches_the_independent_reader(cooked: Cooked, check) -> None:
+    """Each check on each model: it cooks; counts match the reader; local triangles are the
+    source's bit for bit; instances follow traversal with the source's world matrices; world
+    bounds hold their geometry; one TLAS instance per unique placement."""
+    check(cooked)
 
 
 @pytest.mark.parametrize("check", CHECKS, ids=[f.__name__ for f in CHECKS])

@@ -22,6 +22,7 @@ import runtime
 from runtime import accel
 from runtime import format as fmt
 from runtime import synthetic as syn
+from tests.support import gltf_reference
 
 vk_binding = pytest.importorskip("vulkan")
 
@@ -521,8 +522,6 @@ def cooked_name(entry: dict) -> str:
 
 def test_corpus_model_traces_like_its_source(device: Device, positive_entry: dict,
                                              tmp_path_factory: pytest.TempPathFactory) -> None:
-    from tests import gltf_reference as ref
-
     precooked = os.environ.get(ENV_COOKED_DIR)
     if precooked:  # a machine without the cooker's native dependencies (the GPU machine)
         out = Path(precooked) / cooked_name(positive_entry)
@@ -534,7 +533,8 @@ def test_corpus_model_traces_like_its_source(device: Device, positive_entry: dic
         out = tmp_path_factory.mktemp("cooked") / cooked_name(positive_entry)
         cook(positive_entry["file"], out, CookOptions())
     scene = runtime.open(out)
-    src = ref.world_triangles(ref.load(positive_entry["file"])).astype(np.float64)
+    source = gltf_reference.load(positive_entry["file"])
+    src = gltf_reference.world_triangles(source).astype(np.float64)
     if len(src):
         lo, hi = src.reshape(-1, 3).min(0), src.reshape(-1, 3).max(0)
     else:
