@@ -3,7 +3,8 @@
 Why a module of its own: the code registry is the contract with build pipelines (they match on
 codes, `--ignore` takes them, `docs/VALIDATION.md` documents each one and a test keeps the three
 in step). Every `cooker.errors.Code` is also a validation code, always an error: whatever the
-cooker refuses, `validate` reports under the same name.
+cooker refuses, `validate` reports under the same name; likewise every `runtime.checks.SceneCode`
+is the code of a cooked file the runtime refuses.
 
 Invariants:
 * One finding per (file, code, pointer): repeats at the same place (a million bad normals in one
@@ -16,6 +17,10 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+
+import numpy as np
+
+from runtime.checks import SceneCode
 
 from .errors import Code, CookError
 
@@ -62,15 +67,16 @@ CODES: dict[str, tuple[Severity, str]] = {
     "I_UNUSED_MESH": (_I, "a mesh that no node of the default scene places"),
     "I_UNUSED_ACCESSOR": (_I, "an accessor that nothing references"),
     "I_MIRRORED_INSTANCE": (_I, "placements with a negative determinant (TLAS flips facing)"),
-    # Cooked-file checks.
-    "E_HSCENE_MAGIC": (_E, "not an .hscene file (bad magic)"),
-    "E_HSCENE_VERSION": (_E, "an .hscene format version this runtime does not read"),
-    "E_HSCENE_STRUCTURE": (_E, "header, section table, sizes, alignment or padding invalid"),
-    "E_HSCENE_CHECKSUM": (_E, "a header or section CRC-32 does not match"),
-    "E_HSCENE_RANGE": (_E, "a cross-reference (index, mesh, group, material) out of range"),
-    "E_HSCENE_CUSTOM_INDEX": (_E, "a TLAS custom index outside or inconsistent with geometries"),
-    "E_HSCENE_FLAGS": (_E, "unknown header, geometry or TLAS instance flag bits"),
-    "E_HSCENE_METADATA": (_E, "the metadata section is not a UTF-8 JSON object"),
+    # Cooked-file checks: the refusals of runtime.checks, then the bounds only validate checks.
+    SceneCode.MAGIC.value: (_E, "not an .hscene file (bad magic)"),
+    SceneCode.VERSION.value: (_E, "an .hscene format version this runtime does not read"),
+    SceneCode.STRUCTURE.value: (_E, "header, section table, sizes, alignment or padding invalid"),
+    SceneCode.CHECKSUM.value: (_E, "a header or section CRC-32 does not match"),
+    SceneCode.RANGE.value: (_E, "a cross-reference (index, mesh, group, material) out of range"),
+    SceneCode.CUSTOM_INDEX.value: (_E, "a TLAS custom index outside or inconsistent with "
+                                   "geometries"),
+    SceneCode.FLAGS.value: (_E, "unknown header, geometry or TLAS instance flag bits"),
+    SceneCode.METADATA.value: (_E, "the metadata section is not a UTF-8 JSON object"),
     "E_HSCENE_AABB": (_E, "a mesh or instance AABB does not contain its vertices"),
 }
 
@@ -126,3 +132,8 @@ class Findings:
     def items(self) -> list[Finding]:
         """Most severe first, then by code and pointer: stable output for diffs in CI logs."""
         return sorted(self._by_key.values(), key=lambda f: (-f.severity, f.code, f.pointer))
+
+
+def first_locations(mask: np.ndarray, prefix: str, k: int) -> list[str]:
+    """Locations of the first `k` flagged elements: `prefix/<element index>`."""
+    return [f"{prefix}/{int(i)}" for i in np.flatnonzero(mask)[:k]]

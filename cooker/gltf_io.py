@@ -70,6 +70,8 @@ class Document:
     gltf: GLTF2
     buffers: list[memoryview]
     source_bytes: bytes  # the .gltf text or the whole .glb, for the input hash
+    raw_json: dict[str, Any]
+    """The JSON object as parsed, with what pygltflib does not model (validate reads it)."""
     limits: Limits = field(default_factory=Limits)
 
     @property
@@ -99,8 +101,9 @@ def load(path: str | os.PathLike[str], limits: Limits | None = None) -> Document
         json_bytes, bin_chunk = _split_glb(raw, where)
     else:
         json_bytes = raw
-    gltf = _parse_json(json_bytes, where)
-    doc = Document(path=path, gltf=gltf, buffers=[], source_bytes=raw, limits=limits)
+    obj, gltf = _parse_json(json_bytes, where)
+    doc = Document(path=path, gltf=gltf, buffers=[], source_bytes=raw, raw_json=obj,
+                   limits=limits)
     _check_asset(doc)
     doc.buffers = _load_buffers(doc, bin_chunk)
     return doc
@@ -137,7 +140,7 @@ def _split_glb(raw: bytes, where: str) -> tuple[bytes, memoryview | None]:
     return bytes(chunks[0][1]), (bins[0] if bins else None)
 
 
-def _parse_json(json_bytes: bytes, where: str) -> GLTF2:
+def _parse_json(json_bytes: bytes, where: str) -> tuple[dict[str, Any], GLTF2]:
     try:
         text = json_bytes.decode("utf-8-sig")
         obj = json.loads(text)
@@ -147,7 +150,7 @@ def _parse_json(json_bytes: bytes, where: str) -> GLTF2:
         raise CookError(Code.JSON_INVALID, where, "", "top-level JSON value is not an object")
     _check_json_shape(obj, where)
     try:
-        return _build(GLTF2, obj)
+        return obj, _build(GLTF2, obj)
     except (TypeError, ValueError, AttributeError) as exc:
         raise CookError(Code.SCHEMA, where, "", f"glTF JSON does not match the schema: "
                         f"{type(exc).__name__}: {exc}") from None
@@ -281,7 +284,7 @@ def _read_uri(doc: Document, uri: str, ptr: str, folder: Path, length: int) -> b
             return base64.b64decode(payload, validate=True)
         except (binascii.Error, ValueError) as exc:
             raise doc.error(Code.URI_UNSUPPORTED, ptr, f"bad base64 payload: {exc}") from None
-    target = _resolve_inside(doc, uri, ptr, folder)
+    target = resolve_inside(doc, uri, ptr, folder)
     try:
         size = target.stat().st_size
         if size > doc.limits.max_buffer_bytes:
@@ -293,8 +296,12 @@ def _read_uri(doc: Document, uri: str, ptr: str, folder: Path, length: int) -> b
         raise doc.error(Code.IO_ERROR, ptr, f"{uri}: {exc.strerror or exc}") from None
 
 
-def _resolve_inside(doc: Document, uri: str, ptr: str, folder: Path) -> Path:
-    """A relative reference that stays inside the asset's folder, symlinks resolved."""
+def resolve_inside(doc: Document, uri: str, ptr: str, folder: Path) -> Path:
+    """A relative reference that stays inside the asset's folder, symlinks resolved.
+
+    Raises `CookError` (E_URI_ESCAPE) for an absolute path, a scheme, a NUL or a path that
+    leaves `folder`; buffers use it, and validate applies it to image URIs the cook never reads.
+    """
     rel = unquote(uri)
     if "://" in uri or ":" in rel.split("/")[0] or rel.startswith(("/", "\\")) or "\x00" in rel:
         raise doc.error(Code.URI_ESCAPE, ptr, f"{uri!r} is not a relative path inside the "

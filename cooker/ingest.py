@@ -10,12 +10,14 @@ invalid glTF) but carry no triangles and are counted as skipped.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from .accessors import AccessorReader
-from .errors import Code
+from .errors import Code, CookError
 from .gltf_io import Document
 from .triangulate import TRIANGLE_MODES, TRIANGLES, triangle_list
 
@@ -39,7 +41,7 @@ class SourcePrimitive:
 
     @property
     def pointer(self) -> str:
-        return f"/meshes/{self.mesh}/primitives/{self.primitive}"
+        return primitive_pointer(self.mesh, self.primitive)
 
     @property
     def is_triangles(self) -> bool:
@@ -59,9 +61,18 @@ class IngestStats:
     ignored_attributes: dict[str, int] = field(default_factory=dict)
 
 
-def ingest(doc: Document, reader: AccessorReader) -> tuple[list[list[SourcePrimitive]],
-                                                            IngestStats]:
-    """All primitives of all meshes, grouped per glTF mesh, in source order."""
+PrimitiveErrorHandler = Callable[[str, CookError], None]
+"""Called with a primitive's JSON pointer and the error that stopped reading it."""
+
+
+def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandler | None = None
+           ) -> tuple[list[list[SourcePrimitive]], IngestStats]:
+    """All primitives of all meshes, grouped per glTF mesh, in source order.
+
+    Without `on_error` the first bad primitive stops the cook (its `CookError` propagates). With
+    it, each bad primitive is handed to `on_error` and left out, so that a validator reports
+    every broken primitive, not only the first.
+    """
     stats = IngestStats()
     n_materials = len(doc.gltf.materials or [])
     meshes: list[list[SourcePrimitive]] = []
@@ -69,7 +80,13 @@ def ingest(doc: Document, reader: AccessorReader) -> tuple[list[list[SourcePrimi
         prims: list[SourcePrimitive] = []
         for p, prim in enumerate(mesh.primitives or []):
             stats.primitives += 1
-            src = _read_primitive(doc, reader, m, p, prim, n_materials, stats)
+            try:
+                src = read_primitive(doc, reader, m, p, prim, n_materials, stats)
+            except CookError as exc:
+                if on_error is None:
+                    raise
+                on_error(primitive_pointer(m, p), exc)
+                continue
             if src is None:
                 stats.skipped_primitives += 1
                 stats.skipped_no_position_primitives += 1
@@ -88,9 +105,14 @@ def ingest(doc: Document, reader: AccessorReader) -> tuple[list[list[SourcePrimi
     return meshes, stats
 
 
-def _read_primitive(doc: Document, reader: AccessorReader, m: int, p: int, prim: object,
-                    n_materials: int, stats: IngestStats) -> SourcePrimitive | None:
-    ptr = f"/meshes/{m}/primitives/{p}"
+def primitive_pointer(mesh: int, primitive: int) -> str:
+    return f"/meshes/{mesh}/primitives/{primitive}"
+
+
+def read_primitive(doc: Document, reader: AccessorReader, m: int, p: int, prim: Any,
+                   n_materials: int, stats: IngestStats) -> SourcePrimitive | None:
+    """Primitive `p` of mesh `m` as arrays, checked; None when it has no POSITION (skipped)."""
+    ptr = primitive_pointer(m, p)
     mode = 4 if prim.mode is None else prim.mode
     if not isinstance(mode, int) or isinstance(mode, bool) or not 0 <= mode <= 6:
         raise doc.error(Code.SCHEMA, f"{ptr}/mode", f"unknown primitive mode {mode!r}")

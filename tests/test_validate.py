@@ -17,18 +17,15 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pytest
 
+import runtime
 from cooker.cli import main as cli_main
+from cooker.cook import cook
 from cooker.errors import Code, CookError
-from cooker.findings import CODES, Findings, Severity
-from cooker.pipeline import cook
-from cooker.validate import (
-    ValidateConfig,
-    check_scene_tables,
-    scene_error_code,
-    validate_file,
-)
-from runtime.container import build_scene_bytes
+from cooker.findings import CODES, Severity
+from cooker.validate import ValidateConfig, validate_file
 from runtime import format as fmt
+from runtime.checks import SceneCode
+from runtime.container import build_scene_bytes, pack, unpack
 from tests.support.gltf import quad_gltf, write_gltf, write_quad
 from tests.support.paths import REPO_ROOT
 
@@ -202,15 +199,9 @@ def test_validate_errors_exactly_where_the_cook_refuses(corpus_manifest: list[di
 
 
 def _tables(data: bytes) -> tuple[dict, int, bytes]:
-    path_tables = {}
-    header = np.frombuffer(data, fmt.HEADER_DTYPE, count=1)[0]
-    sections = np.frombuffer(data, fmt.SECTION_DTYPE, count=int(header["section_count"]),
-                             offset=fmt.HEADER_DTYPE.itemsize)
-    for entry in sections:
-        kind = fmt.SectionKind(int(entry["kind"]))
-        raw = data[int(entry["offset"]):int(entry["offset"]) + int(entry["byte_size"])]
-        path_tables[kind] = np.frombuffer(raw, fmt.SECTION_DTYPES[kind]).copy()
-    return path_tables, int(header["flags"]), bytes(header["input_hash"])
+    header, _, views = unpack("cooked", data)
+    return ({k: v.copy() for k, v in views.items()}, int(header["flags"]),
+            bytes(header["input_hash"]))
 
 
 def test_cooked_file_checks(tmp_path: Path) -> None:
@@ -235,31 +226,46 @@ def test_cooked_file_checks(tmp_path: Path) -> None:
     assert verdict("aabb.hscene", bad) == {"E_HSCENE_AABB"}  # both mesh and instance box
 
 
-def test_table_checks_beyond_runtime_open(tmp_path: Path) -> None:
+def test_cooked_table_refusals_carry_the_runtime_checkers_code(tmp_path: Path) -> None:
+    # validate reports runtime.checks' own SceneCode: one checker, no matching of messages.
     data, _ = cook(write_quad(tmp_path / "src"), None)
-    t, _, _ = _tables(data)
     K = fmt.SectionKind
-    out = Findings("x")
-    tlas = t[K.TLAS_INSTANCES]
-    tlas["custom_index_mask"] = (tlas["custom_index_mask"] & np.uint32(0xFF000000)) | 7
-    tlas["sbt_offset_flags"] |= np.uint32(0x80 << 24)
-    geoms = t[K.GEOMETRIES]
-    geoms["flags"] |= np.uint32(0x100)
-    check_scene_tables(t[K.VERTICES], t[K.MESHES], t[K.INSTANCES], geoms, tlas, out)
-    assert {(f.code, f.pointer) for f in out.items()} == {
-        ("E_HSCENE_CUSTOM_INDEX", "/sections/TLAS_INSTANCES"),
-        ("E_HSCENE_FLAGS", "/sections/TLAS_INSTANCES"),
-        ("E_HSCENE_FLAGS", "/sections/GEOMETRIES")}
+
+    def tlas_words(t: dict, **field: int) -> None:
+        words = dict(zip(("custom_index", "mask", "sbt_offset", "flags"),
+                         fmt.unpack_tlas_words(t[K.TLAS_INSTANCES]), strict=True))
+        tlas = t[K.TLAS_INSTANCES]
+        tlas["custom_index_mask"], tlas["sbt_offset_flags"] = fmt.pack_tlas_words(
+            **{**words, **field})
+
+    def geometry_flags(t: dict) -> None:
+        t[K.GEOMETRIES]["flags"] |= np.uint32(0x100)
+
+    def index(t: dict) -> None:
+        t[K.INDICES][-1] = 10 ** 6
+
+    def metadata(t: dict) -> None:
+        t[K.METADATA] = np.frombuffer(b"[1]", np.uint8)
+
+    cases = {"custom": (lambda t: tlas_words(t, custom_index=7), SceneCode.CUSTOM_INDEX),
+             "tlas_flags": (lambda t: tlas_words(t, flags=0x80), SceneCode.FLAGS),
+             "sbt": (lambda t: tlas_words(t, sbt_offset=1), SceneCode.STRUCTURE),
+             "geometry_flags": (geometry_flags, SceneCode.FLAGS),
+             "index": (index, SceneCode.RANGE), "metadata": (metadata, SceneCode.METADATA)}
+    for name, (mutate, code) in cases.items():
+        t, flags, ihash = _tables(data)
+        mutate(t)
+        with pytest.raises(runtime.SceneFormatError) as refused:
+            build_scene_bytes(t, flags=flags, input_hash=ihash)  # the writer refuses it too
+        assert refused.value.code == code, name
+        p = tmp_path / f"{name}.hscene"
+        p.write_bytes(pack(t, flags=flags, input_hash=ihash))
+        found = validate_file(p).findings
+        assert [(f.code, f.message) for f in found] == [(code.value, refused.value.reason)], name
 
 
-def test_scene_error_reasons_map_to_codes() -> None:
-    assert scene_error_code("not a .hscene file (bad magic)") == "E_HSCENE_MAGIC"
-    assert scene_error_code("section VERTICES: checksum mismatch") == "E_HSCENE_CHECKSUM"
-    assert scene_error_code("an index is outside its mesh's vertex range") == "E_HSCENE_RANGE"
-    assert scene_error_code("a TLAS instance's custom index is not its group's first "
-                            "geometry") == "E_HSCENE_CUSTOM_INDEX"
-    assert scene_error_code("unknown header flags 0x4") == "E_HSCENE_FLAGS"
-    assert scene_error_code("3 trailing bytes after the last section") == "E_HSCENE_STRUCTURE"
+def test_every_scene_code_is_a_validation_code() -> None:
+    assert {c.value for c in SceneCode} <= set(CODES)
 
 
 # --------------------------------------------------------------------------- CLI contract
