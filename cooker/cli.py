@@ -18,10 +18,10 @@ import runtime
 from runtime import format as fmt
 
 from . import __version__
+from .cook import CookOptions, cook
 from .errors import CookError
+from .fixups import FixupOptions
 from .gltf_io import Limits
-from .pipeline import CookOptions, cook
-from .prepare import PrepareOptions
 from .vertices import VertexOptions
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
@@ -83,13 +83,13 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
     atlas = AtlasOptions(resolution=atlas_resolution, padding=atlas_padding,
                          texels_per_unit=atlas_texels_per_unit, brute_force=atlas_brute_force,
                          max_chart_iterations=atlas_max_chart_iterations)
-    prep = PrepareOptions(repair=repair, normals=normals, uv1=uv1,  # type: ignore[arg-type]
+    prep = FixupOptions(repair=repair, normals=normals, uv1=uv1,  # type: ignore[arg-type]
                           uv1_overwrite=uv1_overwrite, atlas=atlas, jobs=jobs,
                           cache_dir=None if no_cache else (cache_dir or default_cache_dir()))
     options = CookOptions(order=order,  # type: ignore[arg-type]
                           vertex=VertexOptions(tangents=tangents,  # type: ignore[arg-type]
                                                tangent_method=tangent_method),  # type: ignore
-                          prepare=prep, limits=Limits(max_accessor_elements=max_elements),
+                          fixups=prep, limits=Limits(max_accessor_elements=max_elements),
                           progress=not quiet)
     _, report = cook(source, output, options)
     for w in report.warnings:

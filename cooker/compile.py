@@ -1,6 +1,9 @@
 """Scene compile: from cooked meshes and placements to every table of the scene file.
 
 Why a stage: it is where the ray-tracing structure is decided, once, offline:
+* one mesh row per cooked triangle primitive (`mesh_row`, `mesh_table`), grouped per glTF mesh,
+  with consecutive vertex and index ranges and its local AABB; a primitive left without
+  triangles is flagged DEGENERATE and gets no geometry;
 * one mesh instance per (placement, triangle primitive), in traversal order, with its world AABB
   from the 8 transformed corners of the mesh's local AABB (float64, rounded outward to float32);
 * one BLAS group per glTF mesh whose geometries are its non-degenerate primitives, in primitive
@@ -100,6 +103,46 @@ def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placeme
     tlas = _tlas_instances(placements, world32, groups, meshes, mesh_base, materials, morton,
                            stats)
     return CompiledTables(instances, groups, geometries, tlas), stats
+
+
+def mesh_row(mesh: int, primitive: int, material: int, vertices: np.ndarray,
+             triangles: np.ndarray) -> tuple:
+    """One cooked primitive's MESH_DTYPE fields but its ranges (`mesh_table` adds those).
+
+    A primitive left without triangles (all degenerate) is flagged DEGENERATE with a zero box:
+    it keeps its row, so mesh ids still follow the glTF, but gets no BLAS geometry.
+    """
+    if triangles.shape[0] == 0:
+        zero = np.zeros(3, np.float32)
+        return (mesh, primitive, material, int(fmt.MeshFlags.DEGENERATE), zero, zero)
+    pos = vertices["position"]
+    return (mesh, primitive, material, 0, pos.min(axis=0), pos.max(axis=0))
+
+
+def mesh_table(rows: list[tuple], vertex_parts: list[np.ndarray],
+               index_parts: list[np.ndarray]) -> np.ndarray:
+    """The MESH_DTYPE table: `mesh_row` rows plus each primitive's vertex and index range.
+
+    Ranges are consecutive in row order, the order the vertex and index sections concatenate.
+    """
+    meshes = np.zeros(len(rows), dtype=fmt.MESH_DTYPE)
+    if not rows:
+        return meshes
+    vcount = np.array([v.shape[0] for v in vertex_parts], dtype=np.int64)
+    icount = np.array([i.shape[0] for i in index_parts], dtype=np.int64)
+    if vcount.sum() >= 1 << 32 or icount.sum() >= 1 << 32:
+        raise SceneLimitError("the scene has 2^32 or more vertices or indices (u32 ranges)")
+    meshes["vertex_count"] = vcount
+    meshes["first_vertex"] = np.cumsum(vcount) - vcount
+    meshes["index_count"] = icount
+    meshes["first_index"] = np.cumsum(icount) - icount
+    meshes["group_id"] = [r[0] for r in rows]
+    meshes["primitive"] = [r[1] for r in rows]
+    meshes["material_id"] = [r[2] for r in rows]
+    meshes["flags"] = [r[3] for r in rows]
+    meshes["aabb_min"] = np.array([r[4] for r in rows], dtype=np.float32)
+    meshes["aabb_max"] = np.array([r[5] for r in rows], dtype=np.float32)
+    return meshes
 
 
 def world_aabbs(local_min: np.ndarray, local_max: np.ndarray, transforms: np.ndarray

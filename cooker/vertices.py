@@ -22,6 +22,7 @@ from runtime import format as fmt
 
 from .basis import orthonormal_tangents
 from .ingest import SourcePrimitive
+from .materials import MaterialInfo
 from .normals import flat_normals
 
 TangentMode = Literal["auto", "always", "never"]
@@ -37,14 +38,6 @@ class VertexOptions:
     primitive with the normal map's UV set; never: source tangents or the fallback only."""
     tangent_method: TangentMethod = "mikktspace"
     """mikktspace: the reference algorithm (what bakers use); fast: per-vertex accumulation."""
-
-
-@dataclass(frozen=True)
-class MaterialInfo:
-    """What the vertex stage needs to know of a primitive's material."""
-
-    has_normal_texture: bool = False
-    normal_texcoord: int = 0
 
 
 @dataclass

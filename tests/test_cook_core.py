@@ -14,7 +14,7 @@ import pytest
 import runtime
 from cooker import cli
 from cooker.errors import Code, CookError
-from cooker.pipeline import CookOptions, cook
+from cooker.cook import CookOptions, cook
 from runtime import format as fmt
 from tests.support.gltf import GltfBuilder
 from tests.support.meshes import quad
@@ -44,7 +44,7 @@ def test_a_quad_round_trips_through_the_file(tmp_path: Path) -> None:
     assert s.instances["aabb_max"][0].tolist() == [2.0, 3.0, 3.0]
     assert s.groups["geometry_count"].tolist() == [1]
     assert s.tlas_instances["transform"][0].tolist() == [[1, 0, 0, 1], [0, 1, 0, 2], [0, 0, 1, 3]]
-    assert s.tlas_instances["custom_index_mask"][0] >> 24 == 0xFF
+    assert fmt.unpack_tlas_words(s.tlas_instances)[1].tolist() == [0xFF]  # the mask
     assert s.materials.shape == (1,)  # the glTF default material, made explicit
     assert s.geometries["flags"][0] == fmt.GeometryFlags.OPAQUE
 
@@ -156,11 +156,11 @@ def test_mirrored_and_double_sided_instances_get_their_vulkan_flags(tmp_path: Pa
     b.node(mesh=m0, scale=[-1, 1, 1])
     b.node(mesh=m1, translation=[3, 0, 0])
     s = _cook(tmp_path, b, order="source")
-    flags = (s.tlas_instances["sbt_offset_flags"] >> 24).tolist()
-    assert flags == [fmt.InstanceFlags.TRIANGLE_FLIP_FACING
+    custom, _, _, flags = fmt.unpack_tlas_words(s.tlas_instances)
+    assert flags.tolist() == [fmt.InstanceFlags.TRIANGLE_FLIP_FACING
                      | fmt.InstanceFlags.TRIANGLE_FACING_CULL_DISABLE, 0]
     assert s.groups["geometry_count"].tolist() == [1, 2]
-    assert (s.tlas_instances["custom_index_mask"] & 0xFFFFFF).tolist() == [0, 1]
+    assert custom.tolist() == [0, 1]
 
 
 def test_mask_and_blend_geometries_allow_any_hit_once(tmp_path: Path) -> None:
@@ -351,7 +351,7 @@ def test_input_hash_covers_each_input_byte_once(tmp_path: Path) -> None:
     import hashlib
 
     from cooker import gltf_io
-    from cooker.pipeline import input_hash
+    from cooker.cook import input_hash
 
     b = GltfBuilder()
     b.node(mesh=b.mesh([b.primitive(*quad())]))

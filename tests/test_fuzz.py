@@ -43,14 +43,14 @@ def test_harness_reports_an_uncaught_exception_as_a_crash(corpus: Path, tmp_path
                                                           monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
     """The harness must be able to fail: a cooker that raises anything but CookError."""
-    import cooker.pipeline
+    import cooker.cook
 
     ws = fuzz.make_workspace(corpus, tmp_path)
 
     def broken(*args: object, **kwargs: object) -> None:
         raise KeyError("boom")
 
-    monkeypatch.setattr(cooker.pipeline, "cook", broken)
+    monkeypatch.setattr(cooker.cook, "cook", broken)
     case = next(i for i in range(1000) if fuzz.make_case(ws, 1, i)["target"] == "cook")
     outcome, _, detail = fuzz.run_case(ws, 1, case)
     assert outcome == "CRASH cook:KeyError" and "boom" in detail

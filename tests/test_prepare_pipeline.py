@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 import runtime
-from cooker.pipeline import CookOptions, cook
-from cooker.prepare import PrepareOptions
+from cooker.cook import CookOptions, cook
+from cooker.fixups import FixupOptions
 from cooker.uv_atlas import AtlasOptions
 from cooker.vertices import VertexOptions
 from tests.support.gltf import GltfBuilder
@@ -48,7 +48,7 @@ def _mirrored_cylinder() -> GltfBuilder:
 def _cook(tmp_path: Path, b: GltfBuilder, name: str, **prep) -> runtime.Scene:
     src = b.write(tmp_path / "in.gltf")
     out = tmp_path / f"{name}.hscene"
-    cook(src, out, CookOptions(prepare=PrepareOptions(atlas=SMALL_ATLAS, **prep)))
+    cook(src, out, CookOptions(fixups=FixupOptions(atlas=SMALL_ATLAS, **prep)))
     return runtime.open(out)
 
 
@@ -115,7 +115,7 @@ def test_repair_basic_records_each_step_and_keeps_live_triangles(tmp_path) -> No
 def test_the_xatlas_cache_gives_byte_identical_output(tmp_path) -> None:
     b = _mirrored_cylinder()
     src = b.write(tmp_path / "in.gltf")
-    opts = CookOptions(prepare=PrepareOptions(uv1="xatlas", atlas=SMALL_ATLAS,
+    opts = CookOptions(fixups=FixupOptions(uv1="xatlas", atlas=SMALL_ATLAS,
                                               cache_dir=tmp_path / "cache"),
                        vertex=VertexOptions(tangents="auto"))
     first, _ = cook(src, None, opts)
@@ -127,7 +127,7 @@ def test_the_xatlas_cache_gives_byte_identical_output(tmp_path) -> None:
 def test_a_corrupt_or_stale_cache_entry_is_recomputed_not_trusted(tmp_path) -> None:
     b = _mirrored_cylinder()
     src = b.write(tmp_path / "in.gltf")
-    opts = CookOptions(prepare=PrepareOptions(uv1="xatlas", atlas=SMALL_ATLAS,
+    opts = CookOptions(fixups=FixupOptions(uv1="xatlas", atlas=SMALL_ATLAS,
                                               cache_dir=tmp_path / "cache"))
     reference, _ = cook(src, None, opts)
     entries = [p for p in (tmp_path / "cache").rglob("*") if p.is_file()]

@@ -24,7 +24,7 @@ import runtime
 from cooker.cli import main as cli_main
 from cooker.errors import Code, CookError
 from cooker.gltf_io import Limits, load
-from cooker.pipeline import CookOptions, cook
+from cooker.cook import CookOptions, cook
 from runtime.atomic import write_atomic
 from tests.support.gltf import glb_bytes, quad_buffer, quad_gltf, write_gltf, write_quad
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import runtime
-from cooker.pipeline import CookOptions, cook
+from cooker.cook import CookOptions, cook
 from cooker.vertices import VertexOptions
 from tests.support import gltf_reference as gr
 from tests.support.tangent_oracle import (

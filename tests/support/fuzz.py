@@ -227,7 +227,7 @@ _WS: Workspace | None = None
 
 def make_workspace(corpus: Path, root: Path) -> Workspace:
     """Private copies of the seed folders: mutated files are written beside their buffers."""
-    from cooker.pipeline import cook
+    from cooker.cook import cook
 
     ws = Workspace(root=root, corpus=corpus)
     for rel in SEEDS:
@@ -330,9 +330,9 @@ def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0
     """(outcome, seconds, detail). Outcomes: '<target>:ok', '<target>:<code>', 'CRASH ...',
     'TIMEOUT ...'. Detail is the traceback for crashes."""
     import runtime
+    from cooker.cook import CookOptions, cook
     from cooker.errors import CookError
     from cooker.gltf_io import Limits
-    from cooker.pipeline import CookOptions, cook
     from cooker.validate import ValidateConfig, validate_file
 
     case = make_case(ws, seed, case_id)

@@ -1,8 +1,9 @@
-"""Optional source-geometry stages, run only when asked: repair, generated normals, lightmap UVs.
+"""The optional source fix-ups, run only when asked: repair, generated normals, lightmap UVs.
 
 Why a stage: these change the source primitives before vertices are packed, and each costs real
 time (xatlas ~6.5 s per 50k triangles), so the cooker runs none of them by default (model no more
-than a scene needs). Order, per the invariants each relies on:
+than a scene needs). Their counts land in the file's metadata under `stats.prepare`. Order, per
+the invariants each relies on:
 1. repair (pymeshlab, per primitive): attributes travel through its vertex map;
 2. normals: `smooth` fills a missing NORMAL with angle-weighted normals instead of the spec's flat
    ones; `flat` discards authored normals (and so authored tangents, as the spec says);
@@ -15,7 +16,6 @@ and tangent seams survive the bitwise weld.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -23,7 +23,8 @@ from typing import Literal
 import numpy as np
 
 from .ingest import SourcePrimitive
-from .uv_atlas import AtlasOptions
+from .normals import smooth_normals
+from .uv_atlas import AtlasOptions, unwrap_groups
 
 Uv1Mode = Literal["source", "xatlas", "none"]
 NormalsMode = Literal["source", "flat", "smooth"]
@@ -33,7 +34,9 @@ _ATTRS = ("normals", "tangents", "uv0", "uv1")
 
 
 @dataclass(frozen=True)
-class PrepareOptions:
+class FixupOptions:
+    """Which fix-ups run, and how; the defaults run none (the source as authored)."""
+
     repair: RepairLevel = "none"
     """basic: duplicate vertices/faces, null faces, unreferenced vertices; full adds non-manifold
     repair and coherent orientation (see cooker.repair for which steps change triangles)."""
@@ -58,7 +61,9 @@ class PrepareOptions:
 
 
 @dataclass
-class PrepareStats:
+class FixupStats:
+    """What the fix-ups changed: counts, each repair's steps and each atlas's statistics."""
+
     repaired_primitives: int = 0
     repair_refused_steps: int = 0
     smooth_normal_primitives: int = 0
@@ -69,10 +74,14 @@ class PrepareStats:
     atlases: dict[str, dict[str, object]] = field(default_factory=dict)
 
 
-def prepare(meshes: list[list[SourcePrimitive]], options: PrepareOptions,
-            progress: bool = False) -> PrepareStats:
-    """Apply the requested stages to `meshes` in place; return what they changed."""
-    stats = PrepareStats()
+def apply_fixups(meshes: list[list[SourcePrimitive]], options: FixupOptions,
+                 progress: bool = False) -> FixupStats:
+    """Apply the requested fix-ups to `meshes` in place; return what they changed.
+
+    Why in place, on the source primitives: every later stage (vertices, tangents, weld) then
+    sees repaired, normal-complete, unwrapped input as if the file had carried it.
+    """
+    stats = FixupStats()
     if options.repair != "none" or options.normals != "source":
         for prims in meshes:
             for src in prims:
@@ -87,9 +96,10 @@ def prepare(meshes: list[list[SourcePrimitive]], options: PrepareOptions,
     return stats
 
 
-def _repair_and_normals(src: SourcePrimitive, options: PrepareOptions,
-                        stats: PrepareStats) -> None:
+def _repair_and_normals(src: SourcePrimitive, options: FixupOptions,
+                        stats: FixupStats) -> None:
     if options.repair != "none" and src.triangles is not None and src.triangles.shape[0]:
+        # Imported when asked: loading pymeshlab takes ~0.2 s, more than cooking a small file.
         from .repair import RepairOptions, repair_primitive
 
         attrs = {a: getattr(src, a) for a in _ATTRS if getattr(src, a) is not None}
@@ -107,17 +117,13 @@ def _repair_and_normals(src: SourcePrimitive, options: PrepareOptions,
         src.normals = None
         src.tangents = None
     elif options.normals == "smooth" and src.normals is None and src.triangles is not None:
-        from .normals import smooth_normals
-
         src.normals = smooth_normals(src.positions, src.triangles)
         src.tangents = None  # authored tangents belong to authored normals
         stats.smooth_normal_primitives += 1
 
 
-def _unwrap(meshes: list[list[SourcePrimitive]], options: PrepareOptions,
-            stats: PrepareStats, progress: bool) -> None:
-    from .uv_atlas import unwrap_groups
-
+def _unwrap(meshes: list[list[SourcePrimitive]], options: FixupOptions,
+            stats: FixupStats, progress: bool) -> None:
     chosen: list[int] = []
     groups: list[list[tuple[np.ndarray, np.ndarray]]] = []
     members: list[list[SourcePrimitive]] = []
@@ -149,7 +155,3 @@ def _unwrap(meshes: list[list[SourcePrimitive]], options: PrepareOptions,
             stats.unwrapped_primitives += 1
         stats.unwrapped_meshes += 1
         stats.atlases[str(m)] = atlas.to_dict()
-
-
-def stats_dict(stats: PrepareStats) -> dict[str, object]:
-    return dataclasses.asdict(stats)

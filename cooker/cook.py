@@ -1,0 +1,231 @@
+"""The cook: glTF in, one `.hscene` out, stage by stage.
+
+load -> ingest -> traverse -> fix-ups (optional) -> materials -> per primitive (vertices -> weld
+-> order) -> compile -> write.
+Each stage returns a stats record; they land in the file's metadata (counts only, so the output
+stays byte-identical for the same input and options) and, with timings, in `-v` output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from runtime import format as fmt
+from runtime.atomic import write_atomic
+from runtime.container import build_scene_bytes, encode_metadata
+
+from . import __version__
+from .accessors import AccessorReader
+from .compile import SceneLimitError, compile_scene, mesh_row, mesh_table
+from .errors import Code
+from .fixups import FixupOptions, apply_fixups
+from .gltf_io import Document, Limits, load
+from .ingest import SourcePrimitive, ingest
+from .materials import Materials, read_materials
+from .order import triangle_order
+from .scene_graph import traverse
+from .vertices import VertexOptions, VertexStats, build_vertices
+from .weld import compact_first_use, weld
+
+OrderMode = Literal["morton", "source"]
+
+
+@dataclass(frozen=True)
+class CookOptions:
+    """Everything that changes the output. Limits guard the input and change nothing written."""
+
+    order: OrderMode = "morton"
+    """morton: triangles within each mesh and TLAS instances along a Z-curve (BVH builders that
+    follow input order, like lavapipe's, trace ~1000x faster); source: keep the glTF order."""
+    vertex: VertexOptions = field(default_factory=VertexOptions)
+    fixups: FixupOptions = field(default_factory=FixupOptions)
+    limits: Limits = field(default_factory=Limits)
+    progress: bool = False  # a progress bar for slow optional stages (xatlas)
+
+    def canonical(self) -> dict[str, Any]:
+        """The output-affecting options as plain JSON values (metadata and input hash)."""
+        return {"order": self.order, "tangents": self.vertex.tangents,
+                "tangent_method": self.vertex.tangent_method, **self.fixups.canonical()}
+
+
+@dataclass
+class WeldStats:
+    input_vertices: int = 0
+    output_vertices: int = 0
+    dropped_degenerate_triangles: int = 0
+
+
+@dataclass
+class CookReport:
+    source: str
+    file_bytes: int
+    stats: dict[str, Any]
+    timings: dict[str, float]
+    warnings: list[str]
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+
+
+def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str] | None,
+         options: CookOptions | None = None) -> tuple[bytes, CookReport]:
+    """Cook `input_path`; write atomically to `output_path` when given; return (bytes, report).
+
+    Raises `CookError` on invalid input before anything is written.
+    """
+    options = options or CookOptions()
+    timer = _Timer()
+    warnings: list[str] = []
+    with timer.stage("load"):
+        doc = load(input_path, options.limits)
+        reader = AccessorReader(doc)
+    with timer.stage("ingest"):
+        source_meshes, ingest_stats = ingest(doc, reader)
+    with timer.stage("traverse"):
+        placements, traversal_stats = traverse(doc, reader)
+    if traversal_stats.scene is None:
+        warnings.append("the file has no scene: its meshes are cooked with zero instances")
+
+    with timer.stage("fixups"):
+        fixup_stats = apply_fixups(source_meshes, options.fixups, progress=options.progress)
+    materials, material_stats = read_materials(doc, source_meshes)
+    parts = _cook_primitives(source_meshes, materials, options, timer)
+
+    with timer.stage("compile"), _coded_limits(doc):
+        meshes = mesh_table(parts.mesh_rows, parts.vertices, parts.indices)
+        vertices = (np.concatenate(parts.vertices) if parts.vertices
+                    else np.zeros(0, fmt.VERTEX_DTYPE))
+        indices = (np.concatenate(parts.indices) if parts.indices
+                   else np.zeros(0, fmt.INDEX_DTYPE)).astype(fmt.INDEX_DTYPE)
+        tables, cstats = compile_scene(meshes, np.asarray(parts.mesh_base, dtype=np.int64),
+                                       placements, materials.table,
+                                       morton=options.order == "morton")
+        boxes = tables.instances
+        if not (np.isfinite(boxes["aabb_min"]).all() and np.isfinite(boxes["aabb_max"]).all()):
+            # Finite float32 positions under a finite transform can still land past float32's
+            # range; the runtime rejects a file with such a box, so the cook must not write it.
+            raise doc.error(Code.NON_FINITE, "/nodes", "a placed mesh's world bounds overflow "
+                            "float32, the precision the scene file stores")
+
+    stats = {
+        "ingest": dataclasses.asdict(ingest_stats),
+        "traverse": dataclasses.asdict(traversal_stats),
+        "vertices": {k: v for k, v in dataclasses.asdict(parts.vertex_stats).items()
+                     if k != "records"},
+        "weld": dataclasses.asdict(parts.weld_stats),
+        "compile": dataclasses.asdict(cstats),
+        "prepare": dataclasses.asdict(fixup_stats),  # the fix-ups' key in the file's metadata
+        "materials": dataclasses.asdict(material_stats),
+    }
+    metadata = {
+        "source": doc.name,
+        "cooker": {"name": "himalaya-cook", "version": __version__},
+        "options": options.canonical(),
+        "stats": stats,
+        "primitives": parts.vertex_stats.records,
+        "warnings": warnings,
+    }
+    K = fmt.SectionKind
+    section_tables = {
+        K.VERTICES: vertices, K.INDICES: indices, K.MESHES: meshes,
+        K.INSTANCES: tables.instances, K.GROUPS: tables.groups, K.GEOMETRIES: tables.geometries,
+        K.TLAS_INSTANCES: tables.tlas_instances, K.MATERIALS: materials.table,
+        K.METADATA: encode_metadata(metadata),
+    }
+    flags = int(fmt.HeaderFlags.MORTON_ORDER) if options.order == "morton" else 0
+    with timer.stage("write"):
+        data = build_scene_bytes(section_tables, flags=flags,
+                                 input_hash=input_hash(doc, options))
+        if output_path is not None:
+            write_atomic(output_path, data)
+    return data, CookReport(source=str(input_path), file_bytes=len(data), stats=stats,
+                            timings=timer.timings, warnings=warnings)
+
+
+@contextmanager
+def _coded_limits(doc: Document) -> Iterator[None]:
+    """A scene too large for the format's fixed-width fields is invalid input (exit 1)."""
+    try:
+        yield
+    except SceneLimitError as exc:
+        raise doc.error(Code.LIMIT, "", str(exc)) from None
+
+
+def input_hash(doc: Document, options: CookOptions) -> bytes:
+    """SHA-256 over every input byte (the glTF/GLB and each buffer) and the options.
+
+    Each byte is hashed once: a GLB's BIN chunk and data-URI buffers are already part of
+    ``source_bytes``, so only buffers read from their own files are added.
+    """
+    h = hashlib.sha256(b"himalaya-cook input v1\0")
+    external = [part for part, buf in zip(doc.buffers, doc.gltf.buffers or [], strict=True)
+                if isinstance(buf.uri, str) and not buf.uri.startswith("data:")]
+    for part in (doc.source_bytes, *external):
+        h.update(len(part).to_bytes(8, "little"))
+        h.update(part)
+    h.update(json.dumps(options.canonical(), sort_keys=True).encode())
+    return h.digest()
+
+
+@dataclass
+class _CookedPrimitives:
+    """The per-primitive stages' output, in mesh table order."""
+
+    vertices: list[np.ndarray] = field(default_factory=list)
+    indices: list[np.ndarray] = field(default_factory=list)
+    mesh_rows: list[tuple] = field(default_factory=list)
+    mesh_base: list[int] = field(default_factory=lambda: [0])  # first row of each glTF mesh
+    vertex_stats: VertexStats = field(default_factory=VertexStats)
+    weld_stats: WeldStats = field(default_factory=WeldStats)
+
+
+def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Materials,
+                     options: CookOptions, timer: _Timer) -> _CookedPrimitives:
+    """vertices -> weld -> order for every triangle primitive, in glTF mesh/primitive order."""
+    out = _CookedPrimitives()
+    wstats = out.weld_stats
+    for prims in source_meshes:
+        for src in prims:
+            if not src.is_triangles:
+                continue
+            mat = materials.index(src.material)
+            with timer.stage("vertices"):
+                verts, tri = build_vertices(src, materials.infos[mat], options.vertex,
+                                            out.vertex_stats)
+            with timer.stage("weld"):
+                wstats.input_vertices += int(verts.shape[0])
+                verts, tri, dropped = weld(verts, tri)
+                wstats.dropped_degenerate_triangles += dropped
+                wstats.output_vertices += int(verts.shape[0])
+            with timer.stage("order"):
+                if options.order == "morton" and tri.shape[0] > 1:
+                    tri = tri[triangle_order(verts["position"], tri)]
+                    verts, tri = compact_first_use(verts, tri)
+            out.mesh_rows.append(mesh_row(src.mesh, src.primitive, mat, verts, tri))
+            out.vertices.append(verts)
+            out.indices.append(tri.astype(np.uint32).reshape(-1))
+        out.mesh_base.append(len(out.mesh_rows))
+    return out
+
+
+__all__ = ["CookOptions", "CookReport", "cook", "input_hash"]
