@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import format as fmt
-from .checks import SceneCode, SceneFormatError, check_tables, decode_metadata
+from .checks import TABLE_KINDS, SceneCode, SceneFormatError, check_tables, decode_metadata
 from .container import unpack
 
 __all__ = ["Scene", "SceneFormatError", "VertexAttribute", "VertexBinding",
@@ -77,9 +77,8 @@ class Scene:
         """(st_dev, st_ino, st_size, st_mtime_ns) of the file whose mapped views `runtime.open`
         checked, so a loader may skip re-checking them and read the bytes from that file; None
         for a Scene built any other way."""
-        for kind, name in fmt.SECTION_ATTRIBUTES.items():
-            if kind != fmt.SectionKind.METADATA:
-                setattr(self, name, views[kind])
+        for kind in TABLE_KINDS:
+            setattr(self, fmt.SECTION_ATTRIBUTES[kind], views[kind])
         self.metadata = decode_metadata(views[fmt.SectionKind.METADATA], path)
 
     @property
@@ -122,9 +121,8 @@ class Scene:
 
     def close(self) -> None:
         """Release the mapping. Views handed out earlier must not be used afterwards."""
-        for kind, name in fmt.SECTION_ATTRIBUTES.items():
-            if kind != fmt.SectionKind.METADATA:
-                setattr(self, name, None)
+        for kind in TABLE_KINDS:
+            setattr(self, fmt.SECTION_ATTRIBUTES[kind], None)
         buf, self._buffer = self._buffer, None
         if isinstance(buf, mmap.mmap):
             try:

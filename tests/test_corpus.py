@@ -200,8 +200,7 @@ def check_tlas(c: Cooked) -> None:
     assert len(tlas) == len(placements)
     groups = sorted(int(g) for g in tlas["group_id"])
     assert groups == sorted(m for m, _ in placements)
-    flip = (tlas["sbt_offset_flags"] >> np.uint32(24)) & np.uint32(
-        fmt.InstanceFlags.TRIANGLE_FLIP_FACING)
+    flip = fmt.unpack_tlas_words(tlas)[3] & np.uint32(fmt.InstanceFlags.TRIANGLE_FLIP_FACING)
     det = np.linalg.det(tlas["transform"][:, :, :3].astype(np.float64))
     np.testing.assert_array_equal(flip != 0, det < 0)
 
@@ -234,7 +233,7 @@ def test_sample_scene_exercises_what_it_promises(cooked_sample: Cooked) -> None:
     assert s["flat_normal_primitives"] == 2
     assert s["tlas_duplicates_dropped"] == 1  # twin a / twin b
     tlas = cooked_sample.scene.tlas_instances
-    flags = tlas["sbt_offset_flags"] >> np.uint32(24)
+    flags = fmt.unpack_tlas_words(tlas)[3]
     assert np.count_nonzero(flags & fmt.InstanceFlags.TRIANGLE_FLIP_FACING) == 1  # duo mirrored
     assert np.count_nonzero(flags & fmt.InstanceFlags.TRIANGLE_FACING_CULL_DISABLE) == 1  # strip
     mats = cooked_sample.scene.materials
