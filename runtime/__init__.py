@@ -1,7 +1,7 @@
 """Himalaya runtime: read cooked `.hscene` files and (optionally) put them on a Vulkan device.
 
-`runtime.open` and the vertex-layout helpers never import Vulkan; the GPU side lives in
-`runtime.device` and is imported on first use of `runtime.Device`.
+`runtime.open` and the vertex-layout helpers never import Vulkan; the GPU side (`runtime.device`
+and the modules it uses) is imported on first use of `runtime.Device`.
 """
 
 from __future__ import annotations
@@ -37,8 +37,12 @@ __all__ = [
 
 def __getattr__(name: str) -> Any:
     # The Vulkan side is heavy and optional: import it only when asked for.
-    if name in ("Device", "GpuScene", "DeviceError"):
+    if name in ("Device", "DeviceError"):
         from . import device
 
         return getattr(device, name)
+    if name == "GpuScene":
+        from . import resources
+
+        return resources.GpuScene
     raise AttributeError(f"module 'runtime' has no attribute {name!r}")

@@ -1,10 +1,12 @@
-"""A Vulkan device with ray tracing, and a cooked scene loaded onto it.
+"""Device lifetime: the Vulkan instance, the physical and logical device, memory, submissions.
 
 `Device` picks a physical device that has everything the renderer needs (acceleration
 structures, deferred host operations, the ray tracing pipeline, buffer device addresses), or
-raises `DeviceError` naming what is missing on each device it saw. `Device.load(scene)` runs the
-five build phases of `runtime.accel` and returns a `GpuScene` whose `trace` shoots rays through
-the ray tracing pipeline of `runtime.rt_pipeline`.
+raises `DeviceError` naming what is missing on each device it saw. It owns the memory types,
+buffers, a pool of transient build buffers and the one command buffer every submission uses.
+`Device.load(scene)` hands the scene to the acceleration-structure build (`runtime.accel`) and
+returns its `GpuScene`, whose `trace` goes through this device's ray tracing pipeline
+(`runtime.rt_pipeline`, created on first use); both receive the device, neither imports it.
 
 Invariants:
 
@@ -26,12 +28,11 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from . import vk
+from . import accel, rt_pipeline, vk
+from .resources import Buffer, GpuScene
 from .scene import Scene
 
 ENV_DEVICE = "HIMALAYA_DEVICE"
@@ -48,36 +49,11 @@ class DeviceError(RuntimeError):
     """No Vulkan device qualifies, or the Vulkan loader itself is missing."""
 
 
-@dataclass
-class Buffer:
-    """A VkBuffer with its own memory; `address` is its device address (0 without the usage)."""
-
-    handle: Any
-    memory: Any
-    size: int
-    address: int
-    host_visible: bool
-    device_local: bool
-    mapped: Any = None  # cffi buffer of `size` bytes while mapped
-    pointer: Any = None  # char* to the mapped bytes
-
-    def view(self, dtype: Any = np.uint8) -> np.ndarray:
-        """A writable numpy view of the mapped memory."""
-        if self.mapped is None:
-            raise RuntimeError("buffer is not host-visible")
-        return np.frombuffer(self.mapped, dtype=dtype)
-
-    def write(self, offset: int, data: Any, nbytes: int) -> None:
-        """Copy `nbytes` of `data` (anything with the buffer protocol) at `offset`: one memmove,
-        the fastest path into mapped memory measured here."""
-        if nbytes:
-            if offset + nbytes > self.size:
-                raise ValueError("write past the end of a buffer")
-            vk.ffi.memmove(self.pointer + offset, data, nbytes)
-
-
 @dataclass(frozen=True)
 class DeviceInfo:
+    """What the build and the trace pipeline need to know of the chosen physical device: its
+    identity and the limits they size their work by (alignments are at least 1)."""
+
     name: str
     device_type: int
     driver_id: int
@@ -92,7 +68,6 @@ class DeviceInfo:
     shader_group_handle_alignment: int
     max_ray_dispatch_invocation_count: int
     max_compute_work_group_count: tuple[int, int, int]
-    timestamp_period_ns: float
 
     @property
     def is_lavapipe(self) -> bool:
@@ -132,7 +107,7 @@ class Device:
         self._keep: list[Any] = []
         self._closed = False
         self._scenes: list[GpuScene] = []
-        self._pipeline: Any = None
+        self._pipeline: rt_pipeline.TracePipeline | None = None
         self.timings: dict[str, float] = {}
         self.counters: dict[str, float] = {"alloc_s": 0.0, "allocs": 0, "alloc_bytes": 0,
                                            "free_s": 0.0, "frees": 0}
@@ -266,13 +241,13 @@ class Device:
         rt = vk.new("VkPhysicalDeviceRayTracingPipelineFeaturesKHR", keep,
                     sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_FEATURES_KHR,
                     pNext=ray_query if chosen.ray_query else vk.ffi.NULL, rayTracingPipeline=1)
-        accel = vk.new(
+        as_struct = vk.new(
             "VkPhysicalDeviceAccelerationStructureFeaturesKHR", keep,
             sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_FEATURES_KHR,
             pNext=rt, accelerationStructure=1)
         v12 = vk.new("VkPhysicalDeviceVulkan12Features", keep,
                      sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_1_2_FEATURES,
-                     pNext=accel, bufferDeviceAddress=1)
+                     pNext=as_struct, bufferDeviceAddress=1)
         exts = list(REQUIRED_EXTENSIONS)
         if chosen.ray_query:
             exts.append(vk.VK_KHR_RAY_QUERY_EXTENSION_NAME)
@@ -481,20 +456,16 @@ class Device:
         256 MiB), ``upload`` ("auto": file reads for a scene from `runtime.open`; "mapping":
         copy from its views), ``upload_threads`` (0: a few per core).
         """
-        from . import accel
-
         if self._closed:
             raise DeviceError("device is closed")
         gpu = accel.load(self, scene, accel.BuildOptions(**options))
         self._scenes.append(gpu)
         return gpu
 
-    def trace_pipeline(self) -> Any:
+    def trace_pipeline(self) -> rt_pipeline.TracePipeline:
         """The ray tracing pipeline, created on first use and shared by this device's scenes."""
         if self._pipeline is None:
-            from .rt_pipeline import TracePipeline
-
-            self._pipeline = TracePipeline(self)
+            self._pipeline = rt_pipeline.TracePipeline(self)
         return self._pipeline
 
     def close(self) -> None:
@@ -517,45 +488,6 @@ class Device:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-@dataclass
-class GpuScene:
-    """A scene on a device: the TLAS, the BLASes, the vertex/index/geometry-info buffers."""
-
-    device: Device
-    tlas: Any
-    tlas_address: int
-    blas: list[Any]
-    buffers: dict[str, Buffer]
-    geometry_count: int
-    instance_count: int
-    max_sbt_offset: int
-    stats: dict[str, Any] = field(default_factory=dict)
-    closed: bool = False
-
-    def trace(self, origins: Any, directions: Any, tmin: Any = 0.0,
-              tmax: Any = np.inf) -> np.ndarray:
-        """Closest hit of each ray: a structured array of `rt_pipeline.HIT_DTYPE`, one dispatch
-        for up to the device's launch limit (hundreds of millions of rays on both devices)."""
-        if self.closed:
-            raise RuntimeError("GpuScene is closed")
-        return self.device.trace_pipeline().trace(self, origins, directions, tmin, tmax)
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        d = self.device
-        vk.lib.vkDeviceWaitIdle(d.device)
-        destroy = d.procs.vkDestroyAccelerationStructureKHR
-        for h in [*self.blas, self.tlas]:
-            if h is not None:
-                destroy(d.device, h, vk.ffi.NULL)
-        for b in self.buffers.values():
-            d.destroy_buffer(b)
-        self.buffers.clear()
-        self.blas.clear()
 
 
 # --- helpers over physical devices --------------------------------------------------------
@@ -598,18 +530,19 @@ def _inspect(phys: Any) -> _Candidate:
     if not missing:
         rt = vk.new("VkPhysicalDeviceRayTracingPipelineFeaturesKHR", keep,
                     sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_FEATURES_KHR)
-        accel = vk.new(
+        as_struct = vk.new(
             "VkPhysicalDeviceAccelerationStructureFeaturesKHR", keep,
             sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_FEATURES_KHR,
             pNext=rt)
         v12 = vk.new("VkPhysicalDeviceVulkan12Features", keep,
-                     sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_1_2_FEATURES, pNext=accel)
+                     sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_1_2_FEATURES,
+                     pNext=as_struct)
         f2 = vk.new("VkPhysicalDeviceFeatures2", keep,
                     sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_FEATURES_2, pNext=v12)
         vk.lib.vkGetPhysicalDeviceFeatures2(phys, f2)
         if not v12.bufferDeviceAddress:
             missing.append("bufferDeviceAddress feature")
-        if not accel.accelerationStructure:
+        if not as_struct.accelerationStructure:
             missing.append("accelerationStructure feature")
         if not rt.rayTracingPipeline:
             missing.append("rayTracingPipeline feature")
@@ -630,28 +563,27 @@ def _device_info(phys: Any, c: _Candidate) -> DeviceInfo:
     keep: list[Any] = []
     rt = vk.new("VkPhysicalDeviceRayTracingPipelinePropertiesKHR", keep,
                 sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_PROPERTIES_KHR)
-    accel = vk.new(
+    as_struct = vk.new(
         "VkPhysicalDeviceAccelerationStructurePropertiesKHR", keep,
         sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_PROPERTIES_KHR,
         pNext=rt)
     props2 = vk.new("VkPhysicalDeviceProperties2", keep,
-                    sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_PROPERTIES_2, pNext=accel)
+                    sType=vk.VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_PROPERTIES_2, pNext=as_struct)
     vk.lib.vkGetPhysicalDeviceProperties2(phys, props2)
     limits = props2.properties.limits
     return DeviceInfo(
         name=c.name, device_type=c.device_type, driver_id=c.driver_id, api_version=c.api_version,
         ray_query=c.ray_query,
-        scratch_alignment=max(int(accel.minAccelerationStructureScratchOffsetAlignment), 1),
-        max_geometry_count=int(accel.maxGeometryCount),
-        max_instance_count=int(accel.maxInstanceCount),
-        max_primitive_count=int(accel.maxPrimitiveCount),
+        scratch_alignment=max(int(as_struct.minAccelerationStructureScratchOffsetAlignment), 1),
+        max_geometry_count=int(as_struct.maxGeometryCount),
+        max_instance_count=int(as_struct.maxInstanceCount),
+        max_primitive_count=int(as_struct.maxPrimitiveCount),
         shader_group_handle_size=int(rt.shaderGroupHandleSize),
-        shader_group_base_alignment=int(rt.shaderGroupBaseAlignment),
-        shader_group_handle_alignment=int(rt.shaderGroupHandleAlignment),
+        shader_group_base_alignment=max(int(rt.shaderGroupBaseAlignment), 1),
+        shader_group_handle_alignment=max(int(rt.shaderGroupHandleAlignment), 1),
         max_ray_dispatch_invocation_count=int(rt.maxRayDispatchInvocationCount),
         max_compute_work_group_count=tuple(int(limits.maxComputeWorkGroupCount[i])
-                                           for i in range(3)),
-        timestamp_period_ns=float(limits.timestampPeriod))
+                                           for i in range(3)))
 
 
 def _memory_types(phys: Any) -> list[tuple[int, int]]:

@@ -9,9 +9,9 @@ is never served stale and nothing compiled is committed. The cache directory is
 
 Invariants:
 
-* Ray record (32 B): origin.xyz, tmin, direction.xyz, tmax; hit record (48 B): see `_RAW_HIT`.
-* Push constants (32 B): ray buffer address, hit buffer address, geometry info address, ray
-  count, launch width; ray i is launch (i % width, i // width).
+* The records the shaders read and write (rays, hits, geometry info, push constants) are the
+  GPU-side dtypes of `runtime.format`; ray i is launch (i % width, i // width).
+* A SPIR-V cache file is written atomically: a parallel process never reads a half-written one.
 * The hit region holds max(TLAS SBT offset) + 1 copies of the one hit group, so any SBT offset a
   file stores selects a valid record; the record stride is the aligned handle size.
 """
@@ -23,16 +23,20 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from . import format as fmt
 from . import vk
+from .atomic import write_atomic
 
 if TYPE_CHECKING:
-    from .device import Buffer, Device, GpuScene
+    from .device import Device
+    from .resources import Buffer, GpuScene
 
 SHADER_DIR = Path(__file__).resolve().parent.parent / "shaders"
 STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
@@ -44,15 +48,10 @@ HIT_DTYPE = np.dtype([
     ("hit", "?"), ("instance", "<i4"), ("custom_index", "<i4"), ("geometry", "<i4"),
     ("primitive", "<i4"), ("t", "<f4"), ("u", "<f4"), ("v", "<f4"), ("normal", "<f4", 3),
 ])
-"""What `GpuScene.trace` returns. Misses: hit False, ids -1, t inf, u v normal 0. `normal` is the
-interpolated shading normal in world space (unit length)."""
+"""What `GpuScene.trace` returns (built from `fmt.HIT_RECORD_DTYPE`). Misses: hit False, ids
+-1, t inf, u v normal 0. `normal` is the interpolated shading normal in world space (unit
+length)."""
 
-_RAW_HIT = np.dtype([("hit", "<u4"), ("instance", "<u4"), ("custom_index", "<u4"),
-                     ("geometry", "<u4"), ("primitive", "<u4"), ("t", "<f4"), ("u", "<f4"),
-                     ("v", "<f4"), ("normal", "<f4", 3), ("pad", "<f4")])
-assert _RAW_HIT.itemsize == 48
-RAY_BYTES = 32
-PUSH_BYTES = 32
 FLT_MAX = float(np.finfo(np.float32).max)
 
 
@@ -93,18 +92,17 @@ def compile_all(out_dir: Path, digest: str | None = None) -> list[Path]:
         raise ShaderBuildError("glslangValidator not found (Debian: glslang-tools); or point "
                                f"{ENV_SPV_DIR} at a folder of precompiled SPIR-V")
     digest = digest or _source_hash()
-    out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for stage in STAGES:
-        dst = out_dir / f"{stage}.{digest}.spv"
-        tmp = dst.with_suffix(f".tmp{os.getpid()}")
-        proc = subprocess.run([exe, *GLSLANG_ARGS, "-o", str(tmp), str(SHADER_DIR / stage)],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            tmp.unlink(missing_ok=True)
-            raise ShaderBuildError(f"glslangValidator {stage}:\n{proc.stdout}{proc.stderr}")
-        os.replace(tmp, dst)  # atomic: a parallel process never reads a half-written file
-        written.append(dst)
+    with tempfile.TemporaryDirectory(prefix="himalaya-spv-") as tmp:
+        for stage in STAGES:
+            compiled = Path(tmp) / f"{stage}.spv"
+            proc = subprocess.run([exe, *GLSLANG_ARGS, "-o", str(compiled),
+                                   str(SHADER_DIR / stage)], capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise ShaderBuildError(f"glslangValidator {stage}:\n{proc.stdout}{proc.stderr}")
+            dst = out_dir / f"{stage}.{digest}.spv"
+            write_atomic(dst, compiled.read_bytes())
+            written.append(dst)
     return written
 
 
@@ -145,7 +143,7 @@ class TracePipeline:
         self.set_layout = dsl[0]
         all_stages = sum(stage_bits)
         push = vk.new("VkPushConstantRange", keep, stageFlags=all_stages, offset=0,
-                      size=PUSH_BYTES)
+                      size=fmt.PUSH_CONSTANTS_DTYPE.itemsize)
         layouts = vk.ffi.new("VkDescriptorSetLayout[]", [self.set_layout])
         keep.append(layouts)
         pl_info = vk.new("VkPipelineLayoutCreateInfo", keep,
@@ -188,7 +186,7 @@ class TracePipeline:
                                                             hs * len(groups), handles),
                  "vkGetRayTracingShaderGroupHandlesKHR")
         self.handles = bytes(vk.ffi.buffer(handles))
-        self.handle_stride = _align(hs, info.shader_group_handle_alignment)
+        self.handle_stride = fmt.align_up(hs, info.shader_group_handle_alignment)
         pool_size = vk.new("VkDescriptorPoolSize", keep,
                            type=vk.VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR,
                            descriptorCount=1)
@@ -218,16 +216,16 @@ class TracePipeline:
         base = info.shader_group_base_alignment
         stride = self.handle_stride
         hs = info.shader_group_handle_size
-        rgen_size = _align(stride, base)
-        miss_off, miss_size = rgen_size, _align(stride, base)
-        hit_off, hit_size = miss_off + miss_size, _align(stride * hit_records, base)
+        rgen_size = fmt.align_up(stride, base)
+        miss_off, miss_size = rgen_size, fmt.align_up(stride, base)
+        hit_off, hit_size = miss_off + miss_size, fmt.align_up(stride * hit_records, base)
         if self._sbt is None or self._sbt_hit_records < hit_records:
             self.device.destroy_buffer(self._sbt)
             self._sbt = self.device.create_buffer(
                 hit_off + hit_size + base,
                 vk.VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR, host="write")
             self._sbt_hit_records = hit_records
-            start = _align(self._sbt.address, base) - self._sbt.address
+            start = fmt.align_up(self._sbt.address, base) - self._sbt.address
             table = bytearray(hit_off + hit_size)
             h = self.handles
             table[0:hs] = h[0:hs]
@@ -235,7 +233,7 @@ class TracePipeline:
             for k in range(hit_records):
                 table[hit_off + k * stride:hit_off + k * stride + hs] = h[2 * hs:3 * hs]
             self._sbt.write(start, bytes(table), len(table))
-        sbt_base = _align(self._sbt.address, base)
+        sbt_base = fmt.align_up(self._sbt.address, base)
         regions = []
         for off, st, size in ((0, rgen_size, rgen_size), (miss_off, stride, miss_size),
                               (hit_off, stride, hit_size)):
@@ -247,12 +245,14 @@ class TracePipeline:
 
     def _ensure_io(self, n: int) -> tuple[Buffer, Buffer]:
         usage = vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT
-        if self._rays is None or self._rays.size < n * RAY_BYTES:
+        ray_bytes = n * fmt.RAY_RECORD_DTYPE.itemsize
+        if self._rays is None or self._rays.size < ray_bytes:
             self.device.destroy_buffer(self._rays)
             self.device.destroy_buffer(self._hits)
             self._rays = self._hits = None
-            self._rays = self.device.create_buffer(n * RAY_BYTES, usage, host="write")
-            self._hits = self.device.create_buffer(n * _RAW_HIT.itemsize, usage, host="read")
+            self._rays = self.device.create_buffer(ray_bytes, usage, host="write")
+            self._hits = self.device.create_buffer(n * fmt.HIT_RECORD_DTYPE.itemsize, usage,
+                                                   host="read")
         assert self._hits is not None
         return self._rays, self._hits
 
@@ -305,17 +305,17 @@ class TracePipeline:
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
             m = e - s
-            packed = np.empty((m, 8), np.float32)
-            packed[:, 0:3] = o[s:e]
-            packed[:, 3] = lo[s:e]
-            packed[:, 4:7] = dirs[s:e]
-            packed[:, 7] = hi[s:e]
+            packed = np.empty(m, fmt.RAY_RECORD_DTYPE)
+            packed["origin"] = o[s:e]
+            packed["tmin"] = lo[s:e]
+            packed["direction"] = dirs[s:e]
+            packed["tmax"] = hi[s:e]
             rays.write(0, packed, packed.nbytes)
             width = min(m, max_w)
             height = -(-m // width)
-            push = np.array([rays.address, hits.address, ginfo], np.uint64).tobytes() \
-                + np.array([m, width], np.uint32).tobytes()
-            push_c = vk.ffi.new("uint8_t[]", push)
+            push = np.zeros(1, fmt.PUSH_CONSTANTS_DTYPE)
+            push[0] = (rays.address, hits.address, ginfo, m, width)
+            push_c = vk.ffi.new("uint8_t[]", push.tobytes())
 
             def record(cmd: Any, width: int = width, height: int = height,
                        push_c: Any = push_c) -> None:
@@ -328,14 +328,14 @@ class TracePipeline:
                                           vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR
                                           | vk.VK_SHADER_STAGE_MISS_BIT_KHR
                                           | vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR,
-                                          0, PUSH_BYTES, push_c)
+                                          0, fmt.PUSH_CONSTANTS_DTYPE.itemsize, push_c)
                 procs.vkCmdTraceRaysKHR(cmd, *regions, width, height, 1)
                 self.device.barrier(cmd, vk.VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR,
                                     vk.VK_ACCESS_SHADER_WRITE_BIT, vk.VK_PIPELINE_STAGE_HOST_BIT,
                                     vk.VK_ACCESS_HOST_READ_BIT)
 
             self.last_trace_s = self.device.submit(record)
-            raw = hits.view(_RAW_HIT)[:m]
+            raw = hits.view(fmt.HIT_RECORD_DTYPE)[:m]
             dst = out[s:e]
             hit = raw["hit"] != 0
             dst["hit"] = hit
@@ -358,11 +358,6 @@ class TracePipeline:
         vk.lib.vkDestroyDescriptorSetLayout(d, self.set_layout, vk.ffi.NULL)
         for m in self._modules:
             vk.lib.vkDestroyShaderModule(d, m, vk.ffi.NULL)
-
-
-def _align(x: int, a: int) -> int:
-    a = max(int(a), 1)
-    return (int(x) + a - 1) // a * a
 
 
 def main(argv: list[str] | None = None) -> int:

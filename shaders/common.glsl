@@ -13,11 +13,14 @@ struct Payload {
     vec3 normal;
 };
 
-// Matches runtime.device's 24-byte record: {u64 vertex address, u64 index address, u32 material,
-// u32 pad}. A shader finds a geometry's record at gl_InstanceCustomIndexEXT + gl_GeometryIndexEXT.
+// The GPU-side records below are runtime/format.py's dtypes of the same name (GeometryInfo:
+// GEOMETRY_INFO_DTYPE, Push: PUSH_CONSTANTS_DTYPE; Ray and Hit in trace.rgen), member for member;
+// tests/test_shader_records.py checks names, types and std430 offsets against them.
+
+// A geometry's record, at gl_InstanceCustomIndexEXT + gl_GeometryIndexEXT.
 struct GeometryInfo {
-    uvec2 vertices;
-    uvec2 indices;
+    uvec2 vertex_address;  // the mesh's first vertex
+    uvec2 index_address;   // the mesh's first index
     uint material;
     uint pad;
 };
@@ -30,4 +33,8 @@ layout(push_constant) uniform Push {
     uint width;           // launch width: ray index = y * width + x
 } pc;
 
-const uint VERTEX_FLOATS = 14u;  // 56-byte cooked vertex: position 0..2, normal 3..5, ...
+// The cooked vertex (runtime/format.py VERTEX_DTYPE) in floats: its stride and the first float
+// of the position and of the normal.
+const uint VERTEX_FLOATS = 14u;
+const uint VERTEX_POSITION = 0u;
+const uint VERTEX_NORMAL = 3u;

@@ -26,19 +26,19 @@ vec3 fetch3(Floats v, uint vertex, uint first) {
 void main() {
     GeometryInfo gi =
         GeometryInfos(pc.geometry_info).g[gl_InstanceCustomIndexEXT + gl_GeometryIndexEXT];
-    Uints idx = Uints(gi.indices);
-    Floats verts = Floats(gi.vertices);
+    Uints idx = Uints(gi.index_address);
+    Floats verts = Floats(gi.vertex_address);
     uint base = 3u * uint(gl_PrimitiveID);
     uint i0 = idx.u[base];
     uint i1 = idx.u[base + 1u];
     uint i2 = idx.u[base + 2u];
     float w = 1.0 - bary.x - bary.y;
-    vec3 n = w * fetch3(verts, i0, 3u) + bary.x * fetch3(verts, i1, 3u)
-        + bary.y * fetch3(verts, i2, 3u);
+    vec3 n = w * fetch3(verts, i0, VERTEX_NORMAL) + bary.x * fetch3(verts, i1, VERTEX_NORMAL)
+        + bary.y * fetch3(verts, i2, VERTEX_NORMAL);
     if (dot(n, n) < 1e-20) {
         // Normals that cancel out: fall back to the geometric normal so the result is a unit vector.
-        vec3 p0 = fetch3(verts, i0, 0u);
-        n = cross(fetch3(verts, i1, 0u) - p0, fetch3(verts, i2, 0u) - p0);
+        vec3 p0 = fetch3(verts, i0, VERTEX_POSITION);
+        n = cross(fetch3(verts, i1, VERTEX_POSITION) - p0, fetch3(verts, i2, VERTEX_POSITION) - p0);
     }
     // Object to world for a normal: the transpose of the world-to-object linear part.
     vec3 nw = n * mat3(gl_WorldToObjectEXT);

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import runtime
-from runtime import accel
+from runtime import accel, upload
 from runtime import format as fmt
 from runtime import synthetic as syn
 from tests.support import gltf_reference
@@ -99,7 +99,7 @@ def cooked_hit_triangles(scene: Any, r: np.ndarray) -> np.ndarray:
     """World corners (H, 3, 3) of the cooked triangle each hit names, through the same
     instance -> custom index + geometry -> mesh -> local indices path the shader takes."""
     inst = scene.tlas_instances[r["instance"]]
-    assert np.all(r["custom_index"] == (inst["custom_index_mask"] & fmt.MAX_CUSTOM_INDEX))
+    assert np.all(r["custom_index"] == fmt.unpack_tlas_words(inst)[0])
     group = scene.groups[inst["group_id"].astype(np.int64)]
     assert np.all(r["geometry"] < group["geometry_count"])
     row = r["custom_index"].astype(np.int64) + r["geometry"]
@@ -304,7 +304,7 @@ def test_geometry_info_records_point_at_mesh_ranges(device: Device, tmp_path: Pa
     buf = gpu.buffers["geometry_info"]
     if buf.mapped is None:
         pytest.skip("geometry info lives in unmapped device memory on this device")
-    rec = buf.view(accel.GEOMETRY_INFO_DTYPE)[:len(scene.geometries)]
+    rec = buf.view(fmt.GEOMETRY_INFO_DTYPE)[:len(scene.geometries)]
     mesh = scene.meshes[scene.geometries["mesh_id"].astype(np.int64)]
     assert np.array_equal(rec["vertex_address"], gpu.buffers["vertices"].address
                           + mesh["first_vertex"].astype(np.uint64) * np.uint64(56))
@@ -443,11 +443,11 @@ def test_replaced_view_voids_the_open_check(device: Device, tmp_path: Path) -> N
     which rejects it before any build: the verified flag alone is not trusted."""
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "replaced", tables)
-    assert accel.verified_file(scene) is not None
+    assert upload.verified_file(scene) is not None
     idx = np.array(scene.indices)
     idx[5] = 10_000
     scene.indices = idx
-    assert accel.verified_file(scene) is None
+    assert upload.verified_file(scene) is None
     with pytest.raises(runtime.SceneFormatError, match="outside its mesh"):
         device.load(scene)
 
@@ -480,7 +480,7 @@ def test_refused_file_read_falls_back_to_the_mapping(device: Device, tmp_path: P
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "refused", tables)
     ref = device.load(scene)
-    monkeypatch.setattr(accel.os, "preadv", refuse)
+    monkeypatch.setattr(upload.os, "preadv", refuse)
     gpu = device.load(scene)
     assert gpu.stats["upload_source"] == "file" and gpu.stats["upload_read_fallbacks"] >= 3
     assert ref.stats["upload_read_fallbacks"] == 0
@@ -510,6 +510,31 @@ def test_loads_reuse_the_pooled_scratch_and_build_storage(device: Device,
         second.close()
 
 
+def test_a_load_failing_mid_build_frees_what_it_created(device: Device, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failure after the BLAS build (here: a planted one in the TLAS phase) frees every
+    buffer and acceleration structure the load made; the device then loads the scene fine."""
+    def fail(*args: Any) -> Any:
+        raise RuntimeError("planted TLAS failure")
+
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "fails", tables)
+    for opts in ({}, {"compact_below": 2.0}):
+        device.release_transient()
+        before = dict(device.counters)
+        with monkeypatch.context() as patch:
+            patch.setattr(accel, "build_tlas", fail)
+            with pytest.raises(RuntimeError, match="planted"):
+                device.load(scene, **opts)
+        device.release_transient()
+        allocs = device.counters["allocs"] - before["allocs"]
+        assert allocs > 0 and device.counters["frees"] - before["frees"] == allocs, opts
+    gpu = device.load(scene)
+    o, d, r = _trace_mixed(gpu, scene)
+    assert r["hit"].any()
+    gpu.close()
+
+
 # --- the corpus, cooked ---------------------------------------------------------------------
 
 ENV_COOKED_DIR = "HIMALAYA_COOKED_DIR"
@@ -528,7 +553,7 @@ def test_corpus_model_traces_like_its_source(device: Device, positive_entry: dic
         if not out.is_file():
             pytest.skip(f"no pre-cooked {out}")
     else:
-        from cooker.pipeline import CookOptions, cook
+        from cooker.cook import CookOptions, cook
 
         out = tmp_path_factory.mktemp("cooked") / cooked_name(positive_entry)
         cook(positive_entry["file"], out, CookOptions())
@@ -562,7 +587,7 @@ def test_render_writes_a_png_of_the_scene(device: Device, tmp_path: Path) -> Non
     """The picture is decodable by an independent PNG reader, framed on the scene (the centre
     pixel hits, the corners miss) and coloured by the world normal of what was hit."""
     mpimg = pytest.importorskip("matplotlib.image")
-    from cooker.render import BACKGROUND, render
+    from runtime.render import BACKGROUND, render
 
     grid = syn.grid_mesh(4, size=2.0)
     rot = np.eye(4)

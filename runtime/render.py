@@ -7,7 +7,8 @@ transform, a flipped mirror or a broken vertex fetch shows up in the image.
 
 The camera looks at the centre of the world bounds of every instance from a fixed
 three-quarter direction, at the distance where the bounding sphere fills the vertical field of
-view. The PNG writer is a few lines of zlib, so rendering needs no imaging library.
+view. The PNG writer is a few lines of zlib, so rendering needs no imaging library; the PNG is
+written atomically.
 """
 
 from __future__ import annotations
@@ -19,6 +20,10 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+
+from .atomic import write_atomic
+from .device import Device
+from .scene import open as open_scene
 
 Mode = Literal["normals", "ids"]
 FOV_Y_DEG = 40.0
@@ -89,8 +94,6 @@ def write_png(path: str | os.PathLike[str], image: np.ndarray) -> None:
     png = (b"\x89PNG\r\n\x1a\n"
            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
-    from runtime.atomic import write_atomic
-
     write_atomic(path, png)
 
 
@@ -99,14 +102,12 @@ def render(scene_path: str | os.PathLike[str], out_png: str | os.PathLike[str],
            prefer: str = "auto") -> dict[str, object]:
     """Load the cooked scene on a Vulkan device, trace one ray per pixel, write `out_png`.
     Returns what was done (device, hit fraction, load stats) for the CLI to print."""
-    import runtime
-
     if width < 1 or height < 1:
         raise ValueError("width and height must be positive")
-    scene = runtime.open(Path(scene_path))
+    scene = open_scene(Path(scene_path))
     lo, hi = scene_bounds(scene)
     origins, directions = fit_camera(lo, hi, width, height)
-    with runtime.Device(prefer=prefer) as device:
+    with Device(prefer=prefer) as device:
         gpu = device.load(scene)
         hits = gpu.trace(origins, directions)
         stats = dict(gpu.stats)
