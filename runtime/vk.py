@@ -35,7 +35,6 @@ def VK_MAKE_API_VERSION(variant: int, major: int, minor: int, patch: int) -> int
 
 
 VK_API_VERSION_1_2 = VK_MAKE_API_VERSION(0, 1, 2, 0)
-VK_API_VERSION_1_3 = VK_MAKE_API_VERSION(0, 1, 3, 0)
 
 # --- VkResult -------------------------------------------------------------------------------
 VK_SUCCESS = 0
@@ -110,13 +109,11 @@ VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_PROPERTIES_KHR = 10003470
 VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_QUERY_FEATURES_KHR = 1000348013
 
 # --- devices, queues, memory ----------------------------------------------------------------
-VK_PHYSICAL_DEVICE_TYPE_OTHER = 0
 VK_PHYSICAL_DEVICE_TYPE_INTEGRATED_GPU = 1
 VK_PHYSICAL_DEVICE_TYPE_DISCRETE_GPU = 2
 VK_PHYSICAL_DEVICE_TYPE_VIRTUAL_GPU = 3
 VK_PHYSICAL_DEVICE_TYPE_CPU = 4
 VK_DRIVER_ID_MESA_LLVMPIPE = 13
-VK_QUEUE_GRAPHICS_BIT = 0x1
 VK_QUEUE_COMPUTE_BIT = 0x2
 VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT = 0x1
 VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT = 0x2
@@ -139,21 +136,16 @@ VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR = 0x400
 VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT = 0x2
 VK_COMMAND_BUFFER_LEVEL_PRIMARY = 0
 VK_COMMAND_BUFFER_USAGE_ONE_TIME_SUBMIT_BIT = 0x1
-VK_PIPELINE_STAGE_TOP_OF_PIPE_BIT = 0x1
 VK_PIPELINE_STAGE_TRANSFER_BIT = 0x1000
-VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT = 0x2000
 VK_PIPELINE_STAGE_HOST_BIT = 0x4000
 VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR = 0x2000000
 VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR = 0x200000
 VK_ACCESS_SHADER_READ_BIT = 0x20
 VK_ACCESS_SHADER_WRITE_BIT = 0x40
-VK_ACCESS_TRANSFER_READ_BIT = 0x800
 VK_ACCESS_TRANSFER_WRITE_BIT = 0x1000
 VK_ACCESS_HOST_READ_BIT = 0x2000
-VK_ACCESS_HOST_WRITE_BIT = 0x4000
 VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR = 0x200000
 VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR = 0x400000
-VK_QUERY_TYPE_TIMESTAMP = 2
 VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR = 1000150000
 VK_QUERY_RESULT_64_BIT = 0x1
 VK_QUERY_RESULT_WAIT_BIT = 0x2
@@ -163,7 +155,6 @@ VK_ACCELERATION_STRUCTURE_TYPE_TOP_LEVEL_KHR = 0
 VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR = 1
 VK_GEOMETRY_TYPE_TRIANGLES_KHR = 0
 VK_GEOMETRY_TYPE_INSTANCES_KHR = 2
-VK_BUILD_ACCELERATION_STRUCTURE_ALLOW_UPDATE_BIT_KHR = 0x1
 VK_BUILD_ACCELERATION_STRUCTURE_ALLOW_COMPACTION_BIT_KHR = 0x2
 VK_BUILD_ACCELERATION_STRUCTURE_PREFER_FAST_TRACE_BIT_KHR = 0x4
 VK_BUILD_ACCELERATION_STRUCTURE_PREFER_FAST_BUILD_BIT_KHR = 0x8
@@ -185,8 +176,6 @@ VK_SHADER_UNUSED_KHR = 0xFFFFFFFF
 VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR = 1000150000
 
 # --- debug utils ----------------------------------------------------------------------------
-VK_DEBUG_UTILS_MESSAGE_SEVERITY_VERBOSE_BIT_EXT = 0x1
-VK_DEBUG_UTILS_MESSAGE_SEVERITY_INFO_BIT_EXT = 0x10
 VK_DEBUG_UTILS_MESSAGE_SEVERITY_WARNING_BIT_EXT = 0x100
 VK_DEBUG_UTILS_MESSAGE_SEVERITY_ERROR_BIT_EXT = 0x1000
 VK_DEBUG_UTILS_MESSAGE_TYPE_GENERAL_BIT_EXT = 0x1
@@ -200,8 +189,10 @@ VK_KHR_RAY_QUERY_EXTENSION_NAME = "VK_KHR_ray_query"
 VK_EXT_DEBUG_UTILS_EXTENSION_NAME = "VK_EXT_debug_utils"
 VALIDATION_LAYER_NAME = "VK_LAYER_KHRONOS_validation"
 
-# The binding's Python constants that differ from the Vulkan 1.3 headers (vulkan 1.3.275.1 from PyPI,
-# each value compared with the header's; tests/test_vk_constants.py repeats that comparison). Kept as data so the test shows the binding is still wrong and this module is still needed.
+# The binding's Python constants that differ from the Vulkan 1.3 headers (vulkan 1.3.275.1 from
+# PyPI, each value compared with the header's; tests/test_vk_constants.py repeats that
+# comparison). Kept as data so the test shows the binding is still wrong and this module is still
+# needed.
 KNOWN_WRONG_IN_BINDING = (
     "VK_INDEX_TYPE_NONE_KHR",
     "VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR",
@@ -316,11 +307,3 @@ def buffer_device_address(device: Any, buffer: Any) -> int:
                sType=VK_STRUCTURE_TYPE_BUFFER_DEVICE_ADDRESS_INFO, buffer=buffer)
     return int(lib.vkGetBufferDeviceAddress(device, info))
 
-
-def acceleration_structure_address(procs: DeviceProcs, device: Any, accel: Any) -> int:
-    """vkGetAccelerationStructureDeviceAddressKHR through the PFN (the wrapper is broken too)."""
-    keep: list[Any] = []
-    info = new("VkAccelerationStructureDeviceAddressInfoKHR", keep,
-               sType=VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_DEVICE_ADDRESS_INFO_KHR,
-               accelerationStructure=accel)
-    return int(procs.vkGetAccelerationStructureDeviceAddressKHR(device, info))

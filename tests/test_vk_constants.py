@@ -36,9 +36,9 @@ def test_defines_match_the_vulkan_headers() -> None:
         assert vk.constants()[name] == value
 
 
-def test_api_versions_follow_vk_make_api_version() -> None:
+def test_api_version_follows_vk_make_api_version() -> None:
     assert vk.VK_API_VERSION_1_2 == 4202496
-    assert vk.VK_API_VERSION_1_3 == 4206592
+    assert vk.VK_MAKE_API_VERSION(0, 1, 3, 0) == 4206592
 
 
 @pytest.mark.parametrize("name", vk.KNOWN_WRONG_IN_BINDING)
