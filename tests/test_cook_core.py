@@ -13,8 +13,8 @@ import pytest
 
 import runtime
 from cooker import cli
-from cooker.errors import Code, CookError
 from cooker.cook import CookOptions, cook
+from cooker.errors import Code, CookError
 from runtime import format as fmt
 from tests.support.gltf import GltfBuilder
 from tests.support.meshes import quad

@@ -22,9 +22,9 @@ import pytest
 
 import runtime
 from cooker.cli import main as cli_main
+from cooker.cook import CookOptions, cook
 from cooker.errors import Code, CookError
 from cooker.gltf_io import Limits, load
-from cooker.cook import CookOptions, cook
 from runtime.atomic import write_atomic
 from tests.support.gltf import glb_bytes, quad_buffer, quad_gltf, write_gltf, write_quad
 
