@@ -361,11 +361,12 @@ def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0
                 outcome = "validate:" + ("errors" if any(
                     f.severity == 2 for f in rep.findings) else "ok")
         else:
-            data, _ = cook(path, None, CookOptions(limits=limits))
-            # What the cooker writes, the runtime must accept: no corrupt output either.
-            out_path = path.with_suffix(".out.hscene")
-            out_path.write_bytes(data)
+            # What the cooker writes, the runtime must accept: no corrupt output either. The
+            # writer runs the runtime's checks itself, so a refusal may come from the cook.
             try:
+                data, _ = cook(path, None, CookOptions(limits=limits))
+                out_path = path.with_suffix(".out.hscene")
+                out_path.write_bytes(data)
                 with runtime.open(out_path):
                     pass
             except runtime.SceneFormatError as exc:
