@@ -18,6 +18,7 @@ import numpy as np
 from . import format as fmt
 from .checks import TABLE_KINDS, SceneCode, SceneFormatError, check_tables, decode_metadata
 from .container import unpack
+from .culling import cull, extract_frustum
 
 __all__ = ["Scene", "SceneFormatError", "VertexAttribute", "VertexBinding",
            "attribute_descriptions", "binding_description", "open"]
@@ -114,8 +115,6 @@ class Scene:
         Reads the file's AABBs through strided views of the instance records (no copy); the
         planes, the p-vertex test and its conservativeness are in `runtime.culling`.
         """
-        from .culling import cull, extract_frustum
-
         return cull(extract_frustum(view_proj, depth),  # type: ignore[arg-type]
                     self.instances["aabb_min"], self.instances["aabb_max"])
 
