@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pygltflib import Node
 
 from .accessors import AccessorReader
 from .errors import Code
@@ -105,16 +106,8 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
         node = nodes[index]
         world = parent @ locals_[index]
         if node.mesh is not None:
-            if type(node.mesh) is not int or not 0 <= node.mesh < n_meshes:
-                raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
-                                f"mesh {node.mesh!r} does not exist")
-            exts = node.extensions or {}
-            if not isinstance(exts, dict):
-                raise doc.error(Code.SCHEMA, f"/nodes/{index}/extensions", "must be an object")
-            inst = exts.get(INSTANCING)
-            mats = (world @ _instancing_matrices(doc, reader, index, inst) if inst is not None
-                    else world[None])
-            copies += mats.shape[0] if inst is not None else 0
+            mats, instanced = _mesh_node_worlds(doc, reader, index, node, world, n_meshes)
+            copies += mats.shape[0] if instanced else 0
             out_node.append(np.full(mats.shape[0], index, dtype=np.int64))
             out_world.append(mats)
         children = node.children or []
@@ -129,6 +122,29 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
     mesh_arr = node_mesh[node_arr]
     world_arr = (np.concatenate(out_world) if out_world else np.zeros((0, 4, 4))).astype(
         np.float64)
+    _check_worlds(doc, node_arr, world_arr)
+    return (Placements(node_arr, mesh_arr, world_arr, scene),
+            TraversalStats(int(visited.sum()), copies, scene))
+
+
+def _mesh_node_worlds(doc: Document, reader: AccessorReader, index: int, node: Node,
+                      world: np.ndarray, n_meshes: int) -> tuple[np.ndarray, bool]:
+    """(k, 4, 4) world matrices of a mesh node (k copies with EXT_mesh_gpu_instancing), and
+    whether the node is instanced."""
+    if type(node.mesh) is not int or not 0 <= node.mesh < n_meshes:
+        raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
+                        f"mesh {node.mesh!r} does not exist")
+    exts = node.extensions or {}
+    if not isinstance(exts, dict):
+        raise doc.error(Code.SCHEMA, f"/nodes/{index}/extensions", "must be an object")
+    inst = exts.get(INSTANCING)
+    if inst is None:
+        return world[None], False
+    return world @ _instancing_matrices(doc, reader, index, inst), True
+
+
+def _check_worlds(doc: Document, node_arr: np.ndarray, world_arr: np.ndarray) -> None:
+    """Every world matrix finite and within float32, the precision the file stores."""
     if not np.all(np.isfinite(world_arr)):
         bad = int(node_arr[np.nonzero(~np.isfinite(world_arr).all(axis=(1, 2)))[0][0]])
         raise doc.error(Code.NON_FINITE, f"/nodes/{bad}", "world transform is not finite")
@@ -137,8 +153,6 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
                                       > np.finfo(np.float32).max)[0][0]])
         raise doc.error(Code.NON_FINITE, f"/nodes/{bad}", "world transform overflows float32, "
                         "the precision the scene file stores")
-    return (Placements(node_arr, mesh_arr, world_arr, scene),
-            TraversalStats(int(visited.sum()), copies, scene))
 
 
 def _local_matrices(doc: Document) -> np.ndarray:

@@ -19,7 +19,7 @@ exact-method output it is a no-op to float32 rounding (that output is already pr
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,9 +44,6 @@ class TangentStats:
     groups: int  # exact method: 4-rule groups; fast: welded vertices
     ordered_groups: int  # exact method: groups replayed in reference order (GWA neighbours)
     split_corners: int  # exact method: corners whose angular sub-group is not their group
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,

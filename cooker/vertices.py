@@ -94,6 +94,8 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
     normals = _unit_normals(normals, stats)
 
     if generate:
+        # Imported when needed: the tangent methods load scipy.sparse (~0.4 s), which a cook
+        # that generates no tangent never pays for.
         from .tangents import corner_tangents_with_stats
 
         out_tangents, tstats = corner_tangents_with_stats(positions, decoded_normals, tangent_uv,
