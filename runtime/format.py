@@ -200,17 +200,16 @@ def pack_tlas_words(custom_index: Any, mask: Any, sbt_offset: Any,
             raise ValueError(f"TLAS {what} out of range 0..{limit}")
         words.append(arr.astype(np.uint32))
     low_index, high_mask, low_sbt, high_flags = words
-    shift = np.uint32(CUSTOM_INDEX_BITS)
-    return low_index | (high_mask << shift), low_sbt | (high_flags << shift)
+    return (low_index | (high_mask << np.uint32(CUSTOM_INDEX_BITS)),
+            low_sbt | (high_flags << np.uint32(SBT_OFFSET_BITS)))
 
 
 def unpack_tlas_words(tlas: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(custom_index, mask, sbt_offset, flags), u32 arrays, of a ``TLAS_INSTANCE_DTYPE`` table."""
-    shift = np.uint32(CUSTOM_INDEX_BITS)
     first = np.asarray(tlas["custom_index_mask"], dtype=np.uint32)
     second = np.asarray(tlas["sbt_offset_flags"], dtype=np.uint32)
-    return (first & np.uint32(MAX_CUSTOM_INDEX), first >> shift,
-            second & np.uint32(MAX_SBT_OFFSET), second >> shift)
+    return (first & np.uint32(MAX_CUSTOM_INDEX), first >> np.uint32(CUSTOM_INDEX_BITS),
+            second & np.uint32(MAX_SBT_OFFSET), second >> np.uint32(SBT_OFFSET_BITS))
 
 
 class AlphaMode(enum.IntEnum):
