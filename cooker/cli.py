@@ -22,6 +22,7 @@ from .cook import CookOptions, cook
 from .errors import CookError
 from .fixups import FixupOptions
 from .gltf_io import Limits
+from .validate import RENDERERS, ConfigError, exit_code, load_config, make_config, validate_paths
 from .vertices import VertexOptions
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
@@ -192,15 +193,6 @@ def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
 
     Exit 0: clean or only findings below --fail-on; 1: findings at or above it; 2: usage.
     """
-    from .validate import (
-        RENDERERS,
-        ConfigError,
-        exit_code,
-        load_config,
-        make_config,
-        validate_paths,
-    )
-
     try:
         values = load_config(config_path) if config_path is not None else None
         config = make_config(values, fail_on=fail_on, ignore=ignore, max_elements=max_elements)
@@ -233,8 +225,7 @@ def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
                prefer: str) -> None:
     """Render SCENE (.hscene) to a PNG by tracing one ray per pixel on a Vulkan device."""
     from runtime.device import DeviceError
-
-    from .render import render
+    from runtime.render import render
 
     try:
         info = render(scene, output, width, height, mode, prefer)  # type: ignore[arg-type]
