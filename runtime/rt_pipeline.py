@@ -43,6 +43,16 @@ STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
 INCLUDES = ("common.glsl",)
 GLSLANG_ARGS = ("--target-env", "vulkan1.2")
 ENV_SPV_DIR = "HIMALAYA_SPV_DIR"
+STAGE_BITS = (vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR, vk.VK_SHADER_STAGE_MISS_BIT_KHR,
+              vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR)
+"""The stage of each of STAGES."""
+ALL_STAGES = sum(STAGE_BITS)
+SHADER_GROUPS = (
+    (vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_GENERAL_KHR, 0, vk.VK_SHADER_UNUSED_KHR),
+    (vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_GENERAL_KHR, 1, vk.VK_SHADER_UNUSED_KHR),
+    (vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, vk.VK_SHADER_UNUSED_KHR, 2),
+)
+"""(type, general stage, closest-hit stage) of the raygen, miss and hit groups, in SBT order."""
 
 HIT_DTYPE = np.dtype([
     ("hit", "?"), ("instance", "<i4"), ("custom_index", "<i4"), ("geometry", "<i4"),
@@ -111,26 +121,48 @@ class TracePipeline:
 
     def __init__(self, device: Device) -> None:
         self.device = device
-        d, procs = device.device, device.procs
-        keep: list[Any] = []
-        self._keep = keep
+        self._keep: list[Any] = []
         t0 = time.perf_counter()
-        stage_bits = (vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR, vk.VK_SHADER_STAGE_MISS_BIT_KHR,
-                      vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR)
+        self._modules = self._create_modules()
+        self.set_layout, self.layout = self._create_layouts()
+        self.pipeline = self._create_pipeline()
+        info = device.info
+        hs = info.shader_group_handle_size
+        handles = vk.ffi.new("uint8_t[]", hs * len(SHADER_GROUPS))
+        vk.check(device.procs.vkGetRayTracingShaderGroupHandlesKHR(
+            device.device, self.pipeline, 0, len(SHADER_GROUPS), hs * len(SHADER_GROUPS),
+            handles), "vkGetRayTracingShaderGroupHandlesKHR")
+        self.handles = bytes(vk.ffi.buffer(handles))
+        self.handle_stride = fmt.align_up(hs, info.shader_group_handle_alignment)
+        self.pool, self.descriptor_set = self._create_descriptor_set()
+        self._bound_tlas: Any = None
+        self._sbt: Buffer | None = None
+        self._sbt_hit_records = 0
+        self._rays: Buffer | None = None
+        self._hits: Buffer | None = None
+        self.create_s = time.perf_counter() - t0
+
+    def _create_modules(self) -> list[Any]:
+        """One shader module per stage, from the (cached) SPIR-V."""
         modules = []
         for stage in STAGES:
             code = spirv(stage)
             words = vk.ffi.new("uint32_t[]", len(code) // 4)
             vk.ffi.memmove(words, code, len(code))
-            keep.append(words)
-            info = vk.new("VkShaderModuleCreateInfo", keep,
+            self._keep.append(words)
+            info = vk.new("VkShaderModuleCreateInfo", self._keep,
                           sType=vk.VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO,
                           codeSize=len(code), pCode=words)
             m = vk.ffi.new("VkShaderModule *")
-            vk.check(vk.lib.vkCreateShaderModule(d, info, vk.ffi.NULL, m),
+            vk.check(vk.lib.vkCreateShaderModule(self.device.device, info, vk.ffi.NULL, m),
                      "vkCreateShaderModule")
             modules.append(m[0])
-        self._modules = modules
+        return modules
+
+    def _create_layouts(self) -> tuple[Any, Any]:
+        """The descriptor set layout (binding 0: the TLAS, for raygen) and the pipeline layout
+        with the push constants every stage reads."""
+        d, keep = self.device.device, self._keep
         binding = vk.new("VkDescriptorSetLayoutBinding", keep, binding=0,
                          descriptorType=vk.VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR,
                          descriptorCount=1, stageFlags=vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR)
@@ -140,11 +172,9 @@ class TracePipeline:
         dsl = vk.ffi.new("VkDescriptorSetLayout *")
         vk.check(vk.lib.vkCreateDescriptorSetLayout(d, dsl_info, vk.ffi.NULL, dsl),
                  "vkCreateDescriptorSetLayout")
-        self.set_layout = dsl[0]
-        all_stages = sum(stage_bits)
-        push = vk.new("VkPushConstantRange", keep, stageFlags=all_stages, offset=0,
+        push = vk.new("VkPushConstantRange", keep, stageFlags=ALL_STAGES, offset=0,
                       size=fmt.PUSH_CONSTANTS_DTYPE.itemsize)
-        layouts = vk.ffi.new("VkDescriptorSetLayout[]", [self.set_layout])
+        layouts = vk.ffi.new("VkDescriptorSetLayout[]", [dsl[0]])
         keep.append(layouts)
         pl_info = vk.new("VkPipelineLayoutCreateInfo", keep,
                          sType=vk.VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO,
@@ -153,40 +183,38 @@ class TracePipeline:
         pl = vk.ffi.new("VkPipelineLayout *")
         vk.check(vk.lib.vkCreatePipelineLayout(d, pl_info, vk.ffi.NULL, pl),
                  "vkCreatePipelineLayout")
-        self.layout = pl[0]
-        stages = []
-        for module, bit in zip(modules, stage_bits, strict=True):
-            stages.append(vk.new("VkPipelineShaderStageCreateInfo", keep,
-                                 sType=vk.VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO,
-                                 stage=bit, module=module, pName="main"))
+        return dsl[0], pl[0]
+
+    def _create_pipeline(self) -> Any:
+        """The ray tracing pipeline: raygen, miss and one triangles hit group (SHADER_GROUPS)."""
+        keep = self._keep
+        stages = [vk.new("VkPipelineShaderStageCreateInfo", keep,
+                         sType=vk.VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO,
+                         stage=bit, module=module, pName="main")
+                  for module, bit in zip(self._modules, STAGE_BITS, strict=True)]
         unused = vk.VK_SHADER_UNUSED_KHR
-        general = vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_GENERAL_KHR
-        group_fields = [(general, 0, unused), (general, 1, unused),
-                        (vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, unused, 2)]
         groups = [vk.new("VkRayTracingShaderGroupCreateInfoKHR", keep,
                          sType=vk.VK_STRUCTURE_TYPE_RAY_TRACING_SHADER_GROUP_CREATE_INFO_KHR,
                          type=gtype, generalShader=gen, closestHitShader=chit,
                          anyHitShader=unused, intersectionShader=unused)
-                  for gtype, gen, chit in group_fields]
-        stage_arr = vk.structs("VkPipelineShaderStageCreateInfo", stages, keep)
-        group_arr = vk.structs("VkRayTracingShaderGroupCreateInfoKHR", groups, keep)
+                  for gtype, gen, chit in SHADER_GROUPS]
         rt_info = vk.new("VkRayTracingPipelineCreateInfoKHR", keep,
                          sType=vk.VK_STRUCTURE_TYPE_RAY_TRACING_PIPELINE_CREATE_INFO_KHR,
-                         stageCount=len(stages), pStages=stage_arr, groupCount=len(groups),
-                         pGroups=group_arr, maxPipelineRayRecursionDepth=1, layout=self.layout)
+                         stageCount=len(stages),
+                         pStages=vk.structs("VkPipelineShaderStageCreateInfo", stages, keep),
+                         groupCount=len(groups),
+                         pGroups=vk.structs("VkRayTracingShaderGroupCreateInfoKHR", groups,
+                                            keep),
+                         maxPipelineRayRecursionDepth=1, layout=self.layout)
         pipe = vk.ffi.new("VkPipeline *")
-        vk.check(procs.vkCreateRayTracingPipelinesKHR(d, vk.ffi.NULL, vk.ffi.NULL, 1, rt_info,
-                                                      vk.ffi.NULL, pipe),
-                 "vkCreateRayTracingPipelinesKHR")
-        self.pipeline = pipe[0]
-        info = device.info
-        hs = info.shader_group_handle_size
-        handles = vk.ffi.new("uint8_t[]", hs * len(groups))
-        vk.check(procs.vkGetRayTracingShaderGroupHandlesKHR(d, self.pipeline, 0, len(groups),
-                                                            hs * len(groups), handles),
-                 "vkGetRayTracingShaderGroupHandlesKHR")
-        self.handles = bytes(vk.ffi.buffer(handles))
-        self.handle_stride = fmt.align_up(hs, info.shader_group_handle_alignment)
+        vk.check(self.device.procs.vkCreateRayTracingPipelinesKHR(
+            self.device.device, vk.ffi.NULL, vk.ffi.NULL, 1, rt_info, vk.ffi.NULL, pipe),
+            "vkCreateRayTracingPipelinesKHR")
+        return pipe[0]
+
+    def _create_descriptor_set(self) -> tuple[Any, Any]:
+        """A pool with room for one set, and that set (its TLAS is bound per trace)."""
+        d, keep = self.device.device, self._keep
         pool_size = vk.new("VkDescriptorPoolSize", keep,
                            type=vk.VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR,
                            descriptorCount=1)
@@ -196,19 +224,14 @@ class TracePipeline:
         pool = vk.ffi.new("VkDescriptorPool *")
         vk.check(vk.lib.vkCreateDescriptorPool(d, pool_info, vk.ffi.NULL, pool),
                  "vkCreateDescriptorPool")
-        self.pool = pool[0]
+        layouts = vk.ffi.new("VkDescriptorSetLayout[]", [self.set_layout])
+        keep.append(layouts)
         alloc = vk.new("VkDescriptorSetAllocateInfo", keep,
                        sType=vk.VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO,
-                       descriptorPool=self.pool, descriptorSetCount=1, pSetLayouts=layouts)
+                       descriptorPool=pool[0], descriptorSetCount=1, pSetLayouts=layouts)
         ds = vk.ffi.new("VkDescriptorSet *")
         vk.check(vk.lib.vkAllocateDescriptorSets(d, alloc, ds), "vkAllocateDescriptorSets")
-        self.descriptor_set = ds[0]
-        self._bound_tlas: Any = None
-        self._sbt: Buffer | None = None
-        self._sbt_hit_records = 0
-        self._rays: Buffer | None = None
-        self._hits: Buffer | None = None
-        self.create_s = time.perf_counter() - t0
+        return pool[0], ds[0]
 
     # --- resources sized to the request ----------------------------------------------------
     def _ensure_sbt(self, hit_records: int) -> tuple[Any, Any, Any, Any]:
@@ -324,11 +347,8 @@ class TracePipeline:
                 sets = vk.ffi.new("VkDescriptorSet[]", [self.descriptor_set])
                 vk.lib.vkCmdBindDescriptorSets(cmd, vk.VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR,
                                                self.layout, 0, 1, sets, 0, vk.ffi.NULL)
-                vk.lib.vkCmdPushConstants(cmd, self.layout,
-                                          vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR
-                                          | vk.VK_SHADER_STAGE_MISS_BIT_KHR
-                                          | vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR,
-                                          0, fmt.PUSH_CONSTANTS_DTYPE.itemsize, push_c)
+                vk.lib.vkCmdPushConstants(cmd, self.layout, ALL_STAGES, 0,
+                                          fmt.PUSH_CONSTANTS_DTYPE.itemsize, push_c)
                 procs.vkCmdTraceRaysKHR(cmd, *regions, width, height, 1)
                 self.device.barrier(cmd, vk.VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR,
                                     vk.VK_ACCESS_SHADER_WRITE_BIT, vk.VK_PIPELINE_STAGE_HOST_BIT,
