@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-import runtime
 from runtime import format as fmt
+from runtime.checks import SceneFormatError
+from runtime.scene import open as open_scene
 
 from ..compile import world_aabbs
 from ..findings import Findings, first_locations
@@ -24,9 +25,9 @@ from .config import ValidateConfig
 def validate_scene(path: Path, config: ValidateConfig) -> Findings:
     out = Findings(str(path), config.max_locations)
     try:
-        with runtime.open(path) as s:
+        with open_scene(path) as s:
             check_bounds(s.vertices, s.meshes, s.instances, out)
-    except runtime.SceneFormatError as exc:
+    except SceneFormatError as exc:
         out.add(exc.code.value, "", exc.reason)
     return out
 
