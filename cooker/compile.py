@@ -54,8 +54,13 @@ class CompiledTables:
 
 def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placements,
                   materials: np.ndarray, *, morton: bool) -> tuple[CompiledTables, CompileStats]:
-    """`meshes` is the MESH_DTYPE table (one row per triangle primitive, grouped per glTF mesh);
-    `mesh_base[m]` is glTF mesh m's first row (len = glTF meshes + 1)."""
+    """Every table the runtime builds its acceleration structures from (see the module docstring).
+
+    Why offline: the grouping, deduplication and ordering decided here are what lets the runtime
+    build all BLAS in one batched call and the TLAS straight from the file's table.
+    `meshes` is the MESH_DTYPE table (one row per triangle primitive, grouped per glTF mesh);
+    `mesh_base[m]` is glTF mesh m's first row (len = glTF meshes + 1).
+    """
     stats = CompileStats()
     n_groups = mesh_base.shape[0] - 1
     prim_counts = np.diff(mesh_base)

@@ -60,6 +60,8 @@ class CookOptions:
 
 @dataclass
 class WeldStats:
+    """What the exact weld merged and dropped, over every primitive."""
+
     input_vertices: int = 0
     output_vertices: int = 0
     dropped_degenerate_triangles: int = 0

@@ -54,7 +54,11 @@ class VertexStats:
 
 def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: VertexOptions,
                    stats: VertexStats) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (N,) VERTEX_DTYPE, triangles (T, 3) int64 into them) for one primitive."""
+    """(vertices (N,) VERTEX_DTYPE, triangles (T, 3) int64 into them) for one primitive.
+
+    Why per primitive and complete: every vertex of the file has all five attributes, finite,
+    so no consumer needs a per-attribute presence flag or a default of its own.
+    """
     assert src.triangles is not None
     tri = src.triangles
     positions, normals, tangents = src.positions, src.normals, src.tangents
