@@ -109,8 +109,8 @@ class Device:
         self._scenes: list[GpuScene] = []
         self._pipeline: rt_pipeline.TracePipeline | None = None
         self.timings: dict[str, float] = {}
-        self.counters: dict[str, float] = {"alloc_s": 0.0, "allocs": 0, "alloc_bytes": 0,
-                                           "free_s": 0.0, "frees": 0}
+        self.counters: dict[str, float] = {"alloc_s": 0.0, "allocs": 0, "free_s": 0.0,
+                                           "frees": 0}
         """Cumulative buffer allocation / free wall time and counts: a load's stats report its
         share, because on NVIDIA allocating hundreds of MiB costs as much as a BLAS build."""
         self._transient: dict[str, tuple[int, Buffer]] = {}
@@ -351,7 +351,6 @@ class Device:
         c = self.counters
         c["alloc_s"] += time.perf_counter() - t_alloc
         c["allocs"] += 1
-        c["alloc_bytes"] += size
         return buf
 
     def transient_buffer(self, role: str, size: int, usage: int) -> Buffer:

@@ -24,7 +24,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -122,7 +121,6 @@ class TracePipeline:
     def __init__(self, device: Device) -> None:
         self.device = device
         self._keep: list[Any] = []
-        t0 = time.perf_counter()
         self._modules = self._create_modules()
         self.set_layout, self.layout = self._create_layouts()
         self.pipeline = self._create_pipeline()
@@ -140,7 +138,6 @@ class TracePipeline:
         self._sbt_hit_records = 0
         self._rays: Buffer | None = None
         self._hits: Buffer | None = None
-        self.create_s = time.perf_counter() - t0
 
     def _create_modules(self) -> list[Any]:
         """One shader module per stage, from the (cached) SPIR-V."""
