@@ -650,7 +650,10 @@ def write_tlas_instances(device: Device, scene: Scene, instances: np.ndarray,
         raise _fail(scene, "a TLAS instance names a group that does not exist")
     words[:, col] = blas_address[gid]
     buf = upload_table(device, instances, INPUT_USAGE, uploader)
-    max_sbt = int(fmt.unpack_tlas_words(instances)[2].max()) if n else 0
+    # The SBT offset field alone: `fmt.unpack_tlas_words` splits all four fields, which cost
+    # 1.6 ms per 100k instances here against 0.1 ms for this one masked maximum.
+    sbt = instances["sbt_offset_flags"] & np.uint32(fmt.MAX_SBT_OFFSET)
+    max_sbt = int(sbt.max()) if n else 0
     return buf, max_sbt
 
 

@@ -114,8 +114,11 @@ class Uploader:
         """Block until every task of `group` has ended, then re-raise the first error; returns
         the seconds from its first task's start to its last one's end: the copy's own span."""
         tasks = self._tasks.pop(group, [])
-        wait_all(tasks)
-        spans = [f.result() for f in tasks]
+        try:
+            spans = [f.result() for f in tasks]
+        except BaseException:
+            wait_all(tasks)  # the others may still be writing: let them end first
+            raise
         self.fallbacks += sum(fell for _, _, fell in spans)
         return max(e for _, e, _ in spans) - min(s for s, _, _ in spans) if spans else 0.0
 
