@@ -161,3 +161,18 @@ def test_ruff_with_the_complexity_rule_is_clean() -> None:
     result = subprocess.run([ruff, "check", "--no-cache", "cooker", "runtime", "tests", "samples",
                              "benchmarks"], cwd=REPO, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]
+
+
+def test_readme_layout_lists_every_module() -> None:
+    """The README's Layout section is the map of the tree: a module missing there is unmapped."""
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    layout = readme[readme.index("## Layout"):]
+    missing = []
+    for pkg in PACKAGES:
+        for path in sorted((REPO / pkg).glob("*.py")):
+            if path.name != "__init__.py" and f"`{path.name}`" not in layout:
+                missing.append(f"{pkg}/{path.name}")
+        for sub in sorted(p for p in (REPO / pkg).iterdir() if (p / "__init__.py").is_file()):
+            if f"`{sub.name}/`" not in layout:
+                missing.append(f"{pkg}/{sub.name}/")
+    assert not missing, f"README Layout does not list: {missing}"
