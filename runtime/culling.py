@@ -389,7 +389,7 @@ def frustum_hull(planes: Any) -> FrustumHull:
     return FrustumHull(points=pts, rays=rys, edges=np.array(edges).reshape(-1, 3))
 
 
-def _sat_axes(planes: np.ndarray, hull: FrustumHull) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sat_axes(hull: FrustumHull) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Separating-axis candidates besides the planes: the 3 box axes and every frustum edge x box
     axis, with the frustum's projection interval [lo, hi] on each (+-inf along a ray)."""
     axes = [np.eye(3)]
@@ -421,7 +421,7 @@ def exact_mask(planes: Any, aabb_min: Any, aabb_max: Any, *, chunk: int = 65536)
     p = _check_planes(planes)
     hull = frustum_hull(p)
     act = _active(p)
-    ax, lo, hi = _sat_axes(p, hull)
+    ax, lo, hi = _sat_axes(hull)
     mn = np.asarray(aabb_min, dtype=np.float64)
     mx = np.asarray(aabb_max, dtype=np.float64)
     n = mn.shape[0]
