@@ -283,7 +283,8 @@ def _run(job: Job, cache_dir: str | None) -> JobResult:
     data, report = cook(job.source, job.output, cook_options(job.options, xatlas))
     triangles = cache.triangle_count(data)
     if key is not None:
-        cache.store(Path(cache_dir), key, data, triangles)  # type: ignore[arg-type]
+        cache.store(Path(cache_dir), key, data, triangles,  # type: ignore[arg-type]
+                    report.warnings)
     return JobResult(job.name, job.source, job.output, "ok",
                      cache="miss" if cache_dir is not None else "off",
                      triangles=triangles, output_bytes=len(data),
@@ -300,7 +301,8 @@ def _serve(job: Job, cache_dir: Path, key: str, inputs: Any) -> JobResult | None
         return None
     cache.materialize(entry, Path(job.output), protect=identities(inputs.files))
     return JobResult(job.name, job.source, job.output, "ok", cache="hit",
-                     triangles=entry.triangles, output_bytes=len(entry.data))
+                     triangles=entry.triangles, output_bytes=len(entry.data),
+                     warnings=list(entry.warnings))
 
 
 def _failure(job: Job, exc: Exception) -> JobResult:

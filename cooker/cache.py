@@ -34,7 +34,7 @@ import secrets
 import stat
 import sys
 import time
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -203,6 +203,8 @@ class Entry:
     data: bytes
     triangles: int
     inode: tuple[int, int]  # (st_dev, st_ino) of the file that was verified
+    warnings: tuple[str, ...] = ()
+    """The cook's warnings, replayed on a hit so a cached cook says what a fresh one says."""
 
 
 def _paths(cache_dir: Path, key: str) -> tuple[Path, Path]:
@@ -233,7 +235,9 @@ def _verified(blob: Path, meta: Any) -> Entry | None:
     if not isinstance(meta, dict):
         return None
     size, digest, triangles = meta.get("bytes"), meta.get("sha256"), meta.get("triangles")
-    if not (isinstance(size, int) and isinstance(digest, str) and isinstance(triangles, int)):
+    warnings = meta.get("warnings", [])
+    if not (isinstance(size, int) and isinstance(digest, str) and isinstance(triangles, int)
+            and isinstance(warnings, list) and all(isinstance(w, str) for w in warnings)):
         return None
     try:
         with open(blob, "rb") as f:
@@ -245,14 +249,17 @@ def _verified(blob: Path, meta: Any) -> Entry | None:
         return None
     if len(data) != size or hashlib.sha256(data).hexdigest() != digest:
         return None
-    return Entry(path=blob, data=data, triangles=triangles, inode=(st.st_dev, st.st_ino))
+    return Entry(path=blob, data=data, triangles=triangles, inode=(st.st_dev, st.st_ino),
+                 warnings=tuple(warnings))
 
 
-def store(cache_dir: Path, key: str, data: bytes, triangles: int) -> None:
+def store(cache_dir: Path, key: str, data: bytes, triangles: int,
+          warnings: Sequence[str] = ()) -> None:
     """Add an entry (bytes first, the committing record last); a failure leaves no entry."""
     blob, record = _paths(cache_dir, key)
     meta = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
-            "triangles": int(triangles), "identity": cooker_identity(),
+            "triangles": int(triangles), "warnings": list(warnings),
+            "identity": cooker_identity(),
             "created": round(time.time(), 3)}
     write_atomic(blob, data)
     write_atomic(record, json.dumps(meta, sort_keys=True).encode())

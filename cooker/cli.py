@@ -18,7 +18,8 @@ import runtime
 from runtime import format as fmt
 
 from . import __version__
-from .cook import CookOptions, cook
+from .build_cli import build_cmd, cache_group, cached_cook
+from .cook import CookOptions
 from .errors import CookError
 from .fixups import FixupOptions
 from .gltf_io import Limits
@@ -32,6 +33,10 @@ EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
 @click.version_option(__version__, prog_name="himalaya-cook")
 def cli() -> None:
     """Cook glTF 2.0 assets into memory-mappable ray-tracing scene files (.hscene)."""
+
+
+cli.add_command(build_cmd)
+cli.add_command(cache_group)
 
 
 @cli.command("cook")
@@ -62,8 +67,12 @@ def cli() -> None:
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Processes for xatlas.")
 @click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="xatlas result cache (default: $XDG_CACHE_HOME/himalaya/xatlas).")
-@click.option("--no-cache", is_flag=True, help="Do not read or write the xatlas cache.")
+              help="Cook cache, shared with `build` (default: $XDG_CACHE_HOME/himalaya/cook); "
+              "the xatlas cache goes in its xatlas/ folder.")
+@click.option("--no-cache", is_flag=True, help="Neither read nor write the cook and xatlas "
+              "caches.")
+@click.option("--depfile", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write a Make/Ninja depfile listing every file the cook reads.")
 @click.option("--repair", type=click.Choice(["none", "basic", "full"]), default="none",
               show_default=True, help="pymeshlab clean-up per primitive.")
 @click.option("--normals", type=click.Choice(["source", "flat", "smooth"]), default="source",
@@ -77,8 +86,10 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
              uv1: str, uv1_overwrite: bool, atlas_resolution: int, atlas_padding: int,
              atlas_texels_per_unit: float, atlas_brute_force: bool,
              atlas_max_chart_iterations: int, jobs: int, cache_dir: Path | None, no_cache: bool,
+             depfile: Path | None,
              repair: str, normals: str, max_elements: int, verbose: bool, quiet: bool) -> None:
     """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
+    from .cache import default_cache_dir as default_cook_cache
     from .uv_atlas import AtlasOptions, default_cache_dir
 
     atlas = AtlasOptions(resolution=atlas_resolution, padding=atlas_padding,
@@ -86,13 +97,15 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
                          max_chart_iterations=atlas_max_chart_iterations)
     prep = FixupOptions(repair=repair, normals=normals, uv1=uv1,  # type: ignore[arg-type]
                           uv1_overwrite=uv1_overwrite, atlas=atlas, jobs=jobs,
-                          cache_dir=None if no_cache else (cache_dir or default_cache_dir()))
+                          cache_dir=None if no_cache else (cache_dir / "xatlas" if cache_dir
+                                                          else default_cache_dir()))
     options = CookOptions(order=order,  # type: ignore[arg-type]
                           vertex=VertexOptions(tangents=tangents,  # type: ignore[arg-type]
                                                tangent_method=tangent_method),  # type: ignore
                           fixups=prep, limits=Limits(max_accessor_elements=max_elements),
                           progress=not quiet)
-    _, report = cook(source, output, options)
+    report, _ = cached_cook(source, output, options,
+                            None if no_cache else (cache_dir or default_cook_cache()), depfile)
     for w in report.warnings:
         click.echo(f"warning: {source}: {w}", err=True)
     if verbose:

@@ -16,6 +16,9 @@ Each entry is the manifest's dict plus ``"file"``, the absolute path of the main
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +26,25 @@ import pytest
 
 from tests.support.gltf_reference import compressed
 from tests.support.paths import CORPUS_DIR, SHARED_DIR
+
+_CACHE_ROOT: list[str] = []
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    _CACHE_ROOT.append(tempfile.mkdtemp(prefix="himalaya-test-cache-"))
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    for root in _CACHE_ROOT:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Each test gets its own empty $XDG_CACHE_HOME: `cook` and `build` read and write the cook
+    cache there by default, so no test depends on (or fills) the user's cache, and no test sees
+    another's entries (a cached hit would skip the cook a test means to run). A hook rather than
+    an autouse fixture: Hypothesis refuses function-scoped fixtures on its tests."""
+    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="xdg-", dir=_CACHE_ROOT[0])
 
 
 def _manifest() -> list[dict[str, Any]]:

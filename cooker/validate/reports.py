@@ -3,10 +3,21 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from xml.etree import ElementTree as ET
 
 from ..findings import Finding, Severity
+
+_XML_FORBIDDEN = re.compile("[^\t\n\r\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
+
+
+def xml_safe(text: str) -> str:
+    """`text` with the characters XML 1.0 cannot hold (control characters, lone surrogates,
+    U+FFFE/U+FFFF) written as visible escapes (`\\x1b`, `\\udc80`): ElementTree escapes
+    `<&"` but writes these as they are, and one of them makes the whole report unreadable."""
+    return _XML_FORBIDDEN.sub(lambda m: repr(m.group())[1:-1] if ord(m.group()) < 0x100
+                              else f"\\u{ord(m.group()):04x}", text)
 
 
 @dataclass
