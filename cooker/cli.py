@@ -104,8 +104,17 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
                                                tangent_method=tangent_method),  # type: ignore
                           fixups=prep, limits=Limits(max_accessor_elements=max_elements),
                           progress=not quiet)
-    report, _ = cached_cook(source, output, options,
-                            None if no_cache else (cache_dir or default_cook_cache()), depfile)
+    try:
+        report, _ = cached_cook(source, output, options,
+                                None if no_cache else (cache_dir or default_cook_cache()),
+                                depfile)
+    except runtime.SceneFormatError as exc:
+        # The writer runs the readers' checker on the cook's own tables: a refusal there is a
+        # bug of the cooker, not a fault of the user's input.
+        click.echo(f"internal error: E_INTERNAL: {_printable(str(source))}: the cooked tables "
+                   f"failed the scene checker ({exc.code.value}: {exc.reason}); please report "
+                   "it with the file", err=True)
+        raise click.exceptions.Exit(EXIT_INTERNAL) from None
     for w in report.warnings:
         click.echo(f"warning: {source}: {w}", err=True)
     if verbose:
@@ -132,13 +141,13 @@ def _brief(value: object) -> str:
 @click.argument("scene", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def inspect_cmd(scene: Path, as_json: bool) -> None:
-    """Summarise a cooked SCENE file."""
+    """Summarise a cooked SCENE file (a malformed one: exit 1 with its E_HSCENE_* code)."""
     summary = inspect_summary(scene)
     if as_json:
         click.echo(json.dumps(summary, sort_keys=True))
         return
-    click.echo(f"{scene}  (format v{summary['format_version']}, {summary['file_bytes']} bytes,"
-               f" source {summary['source']})")
+    click.echo(f"{_printable(str(scene))}  (format v{summary['format_version']}, "
+               f"{summary['file_bytes']} bytes, source {_printable(str(summary['source']))})")
     for key in ("vertices", "indices", "triangles", "meshes", "instances", "blas_groups",
                 "geometries", "tlas_instances", "tlas_duplicates_dropped", "materials",
                 "skipped_primitives", "dropped_degenerate_triangles", "flat_normal_primitives"):
@@ -149,8 +158,19 @@ def inspect_cmd(scene: Path, as_json: bool) -> None:
                    f"{atlas['charts']} charts, utilisation {atlas['utilisation']:.3f}")
 
 
+def _printable(text: str) -> str:
+    """`text` safe for a terminal: control characters, lone surrogates and other unprintable
+    characters as Python escapes (a file's metadata names its source as it likes)."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
 def inspect_summary(path: Path) -> dict[str, Any]:
-    """The `inspect --json` object: counts read from the file's tables and metadata."""
+    """The `inspect --json` object: counts read from the file's tables and metadata.
+
+    Every metadata key read here is one of `runtime.checks.METADATA_KEYS`, whose types
+    `runtime.open` has checked, so a file that opens has a summary."""
     with runtime.open(path) as s:
         stats = s.metadata.get("stats", {})
         kinds: dict[str, int] = {}
@@ -256,6 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     except CookError as exc:
         click.echo(f"error: {exc}", err=True)
         return EXIT_INVALID
+    except runtime.SceneFormatError as exc:  # a user's .hscene (inspect, render) is malformed
+        click.echo(f"error: {_printable(exc.path)}: {exc.code.value}: {exc.reason}", err=True)
+        return EXIT_INVALID
     except click.exceptions.Exit as exc:
         return int(exc.exit_code)
     except click.exceptions.Abort:
@@ -265,9 +288,6 @@ def main(argv: list[str] | None = None) -> int:
         exc.show()
         return EXIT_USAGE
     except Exception as exc:  # a bug of ours, not the user's input
-        if isinstance(exc, runtime.SceneFormatError):
-            click.echo(f"error: {exc}", err=True)
-            return EXIT_INVALID
         traceback.print_exc()
         click.echo(f"internal error: {type(exc).__name__}: {exc}", err=True)
         return EXIT_INTERNAL
