@@ -169,14 +169,10 @@ def cooker_identity() -> str:
 
     The runtime's modules are included because the writer packs and checks through them.
     """
-    import cooker
-    import runtime
-
     h = hashlib.sha256(b"himalaya-cook identity v1\0")
     h.update(f"format {fmt.FORMAT_VERSION}; cooker {__version__}; numpy {np.__version__}; "
              f"python {sys.version_info[0]}.{sys.version_info[1]}\0".encode())
-    for package in (cooker, runtime):
-        root = Path(package.__file__).parent
+    for root in (Path(__file__).parent, Path(fmt.__file__).parent):  # cooker/, runtime/
         for path in sorted(root.rglob("*.py")):
             _update(h, path.relative_to(root.parent).as_posix().encode())
             _update(h, path.read_bytes())

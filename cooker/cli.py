@@ -12,21 +12,17 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
 import runtime
-from runtime import format as fmt
 
 from . import __version__
 from .build_cli import build_cmd, cache_group, cached_cook
-from .cook import CookOptions
 from .errors import CookError
-from .fixups import FixupOptions
-from .gltf_io import Limits
-from .validate import RENDERERS, ConfigError, exit_code, load_config, make_config, validate_paths
-from .vertices import VertexOptions
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
+# Start-up: every command imports what it needs when it runs (numpy, the cooker's stages, the
+# validator, the GPU stack), so `--help` and a cache hit pay for none of them. `runtime` here
+# is the package, whose names load on first use.
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -78,8 +74,8 @@ cli.add_command(cache_group)
 @click.option("--normals", type=click.Choice(["source", "flat", "smooth"]), default="source",
               show_default=True, help="source: authored, flat where missing (glTF); smooth: "
               "angle-weighted where missing; flat: flat everywhere.")
-@click.option("--max-elements", type=click.IntRange(min=1), default=Limits.max_accessor_elements,
-              show_default=True, help="Largest accessor count accepted.")
+@click.option("--max-elements", type=click.IntRange(min=1), default=None,
+              help="Largest accessor count accepted  [default: the cooker's limit].")
 @click.option("-v", "--verbose", is_flag=True, help="Print per-stage times and statistics.")
 @click.option("-q", "--quiet", is_flag=True, help="Print nothing on success.")
 def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_method: str,
@@ -90,7 +86,14 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
              repair: str, normals: str, max_elements: int, verbose: bool, quiet: bool) -> None:
     """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
     from .cache import default_cache_dir as default_cook_cache
+    from .cook import CookOptions
+    from .fixups import FixupOptions
+    from .gltf_io import Limits
     from .uv_atlas import AtlasOptions, default_cache_dir
+    from .vertices import VertexOptions
+
+    if max_elements is None:
+        max_elements = Limits.max_accessor_elements
 
     atlas = AtlasOptions(resolution=atlas_resolution, padding=atlas_padding,
                          texels_per_unit=atlas_texels_per_unit, brute_force=atlas_brute_force,
@@ -171,6 +174,10 @@ def inspect_summary(path: Path) -> dict[str, Any]:
 
     Every metadata key read here is one of `runtime.checks.METADATA_KEYS`, whose types
     `runtime.open` has checked, so a file that opens has a summary."""
+    import numpy as np
+
+    from runtime import format as fmt
+
     with runtime.open(path) as s:
         stats = s.metadata.get("stats", {})
         kinds: dict[str, int] = {}
@@ -226,6 +233,15 @@ def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
 
     Exit 0: clean or only findings below --fail-on; 1: findings at or above it; 2: usage.
     """
+    from .validate import (
+        RENDERERS,
+        ConfigError,
+        exit_code,
+        load_config,
+        make_config,
+        validate_paths,
+    )
+
     try:
         values = load_config(config_path) if config_path is not None else None
         config = make_config(values, fail_on=fail_on, ignore=ignore, max_elements=max_elements)
