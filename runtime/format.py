@@ -338,3 +338,13 @@ PUSH_CONSTANTS_DTYPE = np.dtype(
 )
 """The push constants of every trace stage (GLSL `Push`)."""
 assert PUSH_CONSTANTS_DTYPE.itemsize == 32
+
+
+if __name__ == "__main__":
+    # `python -m runtime.format --emit-c [PATH]` / `--emit-glsl [PATH]`: runtime.codegen writes
+    # the C header and reader and the GLSL include from this module's definitions.
+    import sys
+
+    from runtime.codegen import main
+
+    sys.exit(main())

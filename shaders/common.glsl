@@ -13,17 +13,10 @@ struct Payload {
     vec3 normal;
 };
 
-// The GPU-side records below are runtime/format.py's dtypes of the same name (GeometryInfo:
-// GEOMETRY_INFO_DTYPE, Push: PUSH_CONSTANTS_DTYPE; Ray and Hit in trace.rgen), member for member;
-// tests/test_shader_records.py checks names, types and std430 offsets against them.
-
-// A geometry's record, at gl_InstanceCustomIndexEXT + gl_GeometryIndexEXT.
-struct GeometryInfo {
-    uvec2 vertex_address;  // the mesh's first vertex
-    uvec2 index_address;   // the mesh's first index
-    uint material;
-    uint pad;
-};
+// The GPU-side records below are runtime/format.py's dtypes of the same name (Push:
+// PUSH_CONSTANTS_DTYPE; Ray and Hit in trace.rgen; GeometryInfo and the vertex layout in the
+// generated hscene.glsl), member for member; tests/test_shader_records.py checks names, types
+// and std430 offsets against them.
 
 layout(push_constant) uniform Push {
     uvec2 rays;           // Ray[count]
@@ -32,9 +25,3 @@ layout(push_constant) uniform Push {
     uint count;
     uint width;           // launch width: ray index = y * width + x
 } pc;
-
-// The cooked vertex (runtime/format.py VERTEX_DTYPE) in floats: its stride and the first float
-// of the position and of the normal.
-const uint VERTEX_FLOATS = 14u;
-const uint VERTEX_POSITION = 0u;
-const uint VERTEX_NORMAL = 3u;

@@ -3,6 +3,7 @@
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_buffer_reference_uvec2 : require
 #extension GL_GOOGLE_include_directive : require
+#include "hscene.glsl"
 #include "common.glsl"
 
 // The renderer's indirection, exactly: geometry record at custom index + geometry index, then
