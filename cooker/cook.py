@@ -21,8 +21,8 @@ from typing import Any, Literal
 import numpy as np
 
 from runtime import format as fmt
-from runtime.atomic import write_atomic
 from runtime.container import build_scene_bytes, encode_metadata
+from runtime.files import write_atomic
 
 from . import __version__
 from .accessors import AccessorReader

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 import xatlas
 
-from runtime.atomic import write_atomic
+from runtime.files import write_atomic
 
 from .mesh_input import check_mesh
 

@@ -33,7 +33,6 @@ from typing import Any
 import numpy as np
 
 from . import format as fmt
-from .atomic import write_atomic
 from .checks import (
     SceneCode,
     SceneFormatError,
@@ -41,6 +40,7 @@ from .checks import (
     check_tables,
     decode_metadata,
 )
+from .files import write_atomic
 
 INPUT_HASH_BYTES = fmt.HEADER_DTYPE["input_hash"].shape[0]
 TABLE_END = fmt.HEADER_DTYPE.itemsize + len(fmt.SECTION_DTYPES) * fmt.SECTION_DTYPE.itemsize

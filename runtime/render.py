@@ -21,8 +21,8 @@ from typing import Literal
 
 import numpy as np
 
-from .atomic import write_atomic
 from .device import Device
+from .files import write_atomic
 from .scene import open as open_scene
 
 Mode = Literal["normals", "ids"]

@@ -31,7 +31,7 @@ import numpy as np
 
 from . import format as fmt
 from . import vk
-from .atomic import write_atomic
+from .files import write_atomic
 
 if TYPE_CHECKING:
     from .device import Device

@@ -25,7 +25,8 @@ from cooker.cli import main as cli_main
 from cooker.cook import CookOptions, cook
 from cooker.errors import Code, CookError
 from cooker.gltf_io import Limits, load
-from runtime.atomic import write_atomic
+from runtime.files import write_atomic
+from tests.support.files import leftover_temporaries
 from tests.support.gltf import glb_bytes, quad_buffer, quad_gltf, write_gltf, write_quad
 
 
@@ -307,7 +308,7 @@ def test_sigkill_at_random_moments_leaves_a_whole_output(tmp_path: Path) -> None
     big = tmp_path / "big" / "blob"
     bad = _kill_trials(_write_forever, (payloads, str(big)), big, set(payloads), 12, rng, 0.3)
     assert bad == 0
-    leftovers = list(big.parent.glob(".blob.*.tmp"))
+    leftovers = leftover_temporaries(big.parent)
     print(f"SIGKILL: 32 trials, whole outputs every time; {len(leftovers)} temp files left "
           "behind by killed writes (a kill cannot clean up)")
 

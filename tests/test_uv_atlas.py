@@ -10,6 +10,7 @@ import pytest
 
 from cooker import uv_atlas
 from cooker.uv_atlas import AtlasOptions, UnwrapResult, unwrap_group, unwrap_groups
+from tests.support.files import leftover_temporaries
 from tests.support.meshes import height_field, torus
 
 SMALL = AtlasOptions(resolution=256, padding=2)
@@ -206,7 +207,7 @@ def test_corrupt_cache_entry_is_recomputed(tmp_path):
     entry.write_bytes(b"not an npz")
     again = unwrap_groups(groups, SMALL, cache_dir=tmp_path)
     assert not again[0][1].cache_hit and again == first
-    assert not list(tmp_path.rglob(".tmp-*"))  # atomic writes leave no temporary behind
+    assert not leftover_temporaries(tmp_path)  # atomic writes leave no temporary behind
 
 
 def test_parallel_equals_inline():

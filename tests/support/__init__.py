@@ -20,4 +20,6 @@ Modules:
 * `tangent_oracle`: the files of the reference MikkTSpace output and how to line them up with
   the corpus.
 * `fuzz`: the mutation fuzzer run by `make fuzz` (`python -m tests.support.fuzz`).
+* `files`: hostile file-system entries (FIFO, device links, loops, sockets), the atomic writer's
+  leftover temporaries, and a CLI runner with a timeout so that a blocking open fails fast.
 """
