@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SAMPLE_GLTF := build/samples/sample_scene.gltf
 SAMPLE_OUT := build/samples/sample_scene.hscene
 
-.PHONY: venv system-deps shaders cook test bench fuzz lint clean
+.PHONY: venv system-deps shaders headers cook test bench fuzz lint clean
 
 venv: $(STAMP)
 
@@ -37,6 +37,12 @@ fuzz: venv
 
 shaders: venv
 	$(PY) -m runtime.rt_pipeline
+
+# The C header and reader and the GLSL include, generated from runtime/format.py (checked in;
+# tests/test_codegen.py fails when they differ from what the module says).
+headers: venv
+	$(PY) -m runtime.format --emit-c
+	$(PY) -m runtime.format --emit-glsl
 
 lint: venv
 	$(VENV)/bin/ruff check cooker runtime tests samples benchmarks

@@ -39,7 +39,9 @@ if TYPE_CHECKING:
 
 SHADER_DIR = Path(__file__).resolve().parent.parent / "shaders"
 STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
-INCLUDES = ("common.glsl",)
+INCLUDES = ("common.glsl", "hscene.glsl")
+"""Every file a stage `#include`s (hscene.glsl is generated from `runtime.format`): all of them
+are hashed into the SPIR-V cache name, so an edit to any include recompiles."""
 GLSLANG_ARGS = ("--target-env", "vulkan1.2")
 ENV_SPV_DIR = "HIMALAYA_SPV_DIR"
 STAGE_BITS = (vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR, vk.VK_SHADER_STAGE_MISS_BIT_KHR,

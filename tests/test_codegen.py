@@ -134,3 +134,10 @@ def test_editing_the_generated_include_changes_the_spirv_name(
     include = copy / "hscene.glsl"
     include.write_text(include.read_text(encoding="utf-8") + "// edited\n", encoding="utf-8")
     assert rt_pipeline._source_hash() != before
+
+
+def test_format_doc_lists_every_c_error_code_with_its_value() -> None:
+    doc = (REPO_ROOT / "docs" / "FORMAT.md").read_text(encoding="utf-8")
+    rows = {m.group(1): (m.group(2), int(m.group(3))) for m in re.finditer(
+        r"^\| `(HSCENE_E_\w+)` \| `(E_\w+)` \| (-\d+)", doc, re.M)}
+    assert rows == {c: (s, v) for c, v, s in codegen.error_codes()}
