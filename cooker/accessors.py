@@ -8,6 +8,9 @@ Invariants:
 * `normalized` integers become floats by the glTF rule (signed: max(c / (2^(b-1) - 1), -1),
   unsigned: c / (2^b - 1)), computed in float64 and rounded once to float32.
 * Sparse substitution happens after the base decode, indices range-checked.
+* Each accessor is decoded, converted to float32 and widened to int64 indices at most once
+  (cached, read-only): a thousand primitives sharing one accessor hold one copy, and the bytes
+  decoded over the document are charged to a `MemoryBudget` of `Limits.max_memory` first.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import Code
-from .gltf_io import Document
+from .gltf_io import Document, MemoryBudget
 
 COMPONENT_DTYPES: dict[int, np.dtype] = {
     5120: np.dtype("i1"),
@@ -44,6 +47,10 @@ class AccessorReader:
     def __init__(self, doc: Document) -> None:
         self.doc = doc
         self._raw: dict[int, np.ndarray] = {}
+        self._floats: dict[int, np.ndarray] = {}
+        self._indices: dict[int, np.ndarray] = {}
+        # Its own budget: validate decodes every accessor, referenced or not, besides the cook.
+        self.decoded = MemoryBudget(doc.limits.max_memory, str(doc.path))
 
     def count(self, index: int, pointer: str) -> int:
         acc = self._accessor(index, pointer)
@@ -63,14 +70,21 @@ class AccessorReader:
         raw = self.raw(index, pointer)
         if raw.dtype == np.float32:
             return raw
-        if acc.normalized:
-            bits = raw.dtype.itemsize * 8
-            if raw.dtype.kind == "i":
-                out = np.maximum(raw / float((1 << (bits - 1)) - 1), -1.0)
+        if index not in self._floats:
+            # float64 temporaries, then the float32 result
+            self.decoded.charge(raw.size * 12, f"/accessors/{index}", "converting the accessor")
+            if acc.normalized:
+                bits = raw.dtype.itemsize * 8
+                if raw.dtype.kind == "i":
+                    out = np.maximum(raw / float((1 << (bits - 1)) - 1), -1.0)
+                else:
+                    out = raw / float((1 << bits) - 1)
+                out = out.astype(np.float32)
             else:
-                out = raw / float((1 << bits) - 1)
-            return out.astype(np.float32)
-        return raw.astype(np.float32)
+                out = raw.astype(np.float32)
+            out.flags.writeable = False
+            self._floats[index] = out
+        return self._floats[index]
 
     def indices(self, index: int, pointer: str) -> np.ndarray:
         """Index accessor as a flat int64 array; must be SCALAR of an unsigned type."""
@@ -78,9 +92,13 @@ class AccessorReader:
         if acc.type != "SCALAR" or acc.componentType not in INDEX_COMPONENT_TYPES:
             raise self.doc.error(Code.ACCESSOR, f"/accessors/{index}", "indices must be SCALAR "
                                  "UNSIGNED_BYTE/SHORT/INT")
-        if acc.bufferView is None and acc.sparse is None:
-            pass  # all-zero indices: legal, every triangle degenerate
-        return self.raw(index, pointer)[:, 0].astype(np.int64)
+        if index not in self._indices:
+            raw = self.raw(index, pointer)  # no bufferView: all zeros, legal, all degenerate
+            self.decoded.charge(raw.shape[0] * 8, f"/accessors/{index}", "widening the indices")
+            out = raw[:, 0].astype(np.int64)
+            out.flags.writeable = False
+            self._indices[index] = out
+        return self._indices[index]
 
     def _accessor(self, index: object, pointer: str):  # noqa: ANN202 - pygltflib type
         accessors = self.doc.gltf.accessors or []
@@ -90,7 +108,17 @@ class AccessorReader:
                                  f"({len(accessors)} accessors)")
         return accessors[index]
 
-    def _decode(self, index: int, pointer: str) -> np.ndarray:
+    def checked_count(self, index: int, pointer: str) -> int:
+        """The element count of an accessor whose layout is proven to fit its storage (types,
+        the element limit, the buffer view's bounds) without decoding it: what a memory
+        estimate may trust, since a count larger than its data is refused here first."""
+        acc, ptr, dtype, ncomp, count = self._layout(index, pointer)
+        if acc.bufferView is not None:
+            self._strided(acc, ptr, dtype, ncomp, count)
+        return count
+
+    def _layout(self, index: int, pointer: str) -> tuple:
+        """(accessor, pointer, dtype, components, count), each checked."""
         doc = self.doc
         acc = self._accessor(index, pointer)
         ptr = f"/accessors/{index}"
@@ -109,6 +137,12 @@ class AccessorReader:
         if count > doc.limits.max_accessor_elements:
             raise doc.error(Code.LIMIT, f"{ptr}/count", f"{count} elements, limit "
                             f"{doc.limits.max_accessor_elements} (raise with --max-elements)")
+        return acc, ptr, dtype, ncomp, count
+
+    def _decode(self, index: int, pointer: str) -> np.ndarray:
+        acc, ptr, dtype, ncomp, count = self._layout(index, pointer)
+        self.decoded.charge(count * ncomp * dtype.itemsize, f"{ptr}/count",
+                            f"decoding {count} {acc.type} elements")
         if acc.bufferView is None:
             out = np.zeros((count, ncomp), dtype=dtype)
         else:
@@ -126,7 +160,7 @@ class AccessorReader:
         view = views[view_index]
         vptr = f"/bufferViews/{view_index}"
         buffer_index = view.buffer
-        if not isinstance(buffer_index, int) or not 0 <= buffer_index < len(doc.buffers):
+        if type(buffer_index) is not int or not 0 <= buffer_index < len(doc.buffers):
             raise doc.error(Code.REFERENCE, f"{vptr}/buffer", f"buffer {buffer_index!r} does not "
                             "exist")
         offset = _int_field(doc, view.byteOffset, f"{vptr}/byteOffset", default=0)
@@ -142,6 +176,14 @@ class AccessorReader:
 
     def _view_elements(self, acc, ptr: str, dtype: np.dtype, ncomp: int,  # noqa: ANN001
                        count: int) -> np.ndarray:
+        data, offset, stride = self._strided(acc, ptr, dtype, ncomp, count)
+        view = np.ndarray((count, ncomp), dtype=dtype, buffer=data, offset=offset,
+                          strides=(stride, dtype.itemsize))
+        return np.array(view, dtype=dtype, copy=True)
+
+    def _strided(self, acc, ptr: str, dtype: np.dtype, ncomp: int,  # noqa: ANN001
+                 count: int) -> tuple[memoryview, int, int]:
+        """(view bytes, byte offset, stride) of `count` elements, proven inside the view."""
         data, stride = self._buffer_view(acc.bufferView, f"{ptr}/bufferView")
         offset = _int_field(self.doc, acc.byteOffset, f"{ptr}/byteOffset", default=0)
         elem = dtype.itemsize * ncomp
@@ -154,9 +196,7 @@ class AccessorReader:
             raise self.doc.error(Code.BUFFER_BOUNDS, ptr, f"{count} elements at stride {stride} "
                                  f"from byte {offset} need {end} bytes; the buffer view has "
                                  f"{len(data)}")
-        view = np.ndarray((count, ncomp), dtype=dtype, buffer=data, offset=offset,
-                          strides=(stride, dtype.itemsize))
-        return np.array(view, dtype=dtype, copy=True)
+        return data, offset, stride
 
     def _apply_sparse(self, acc, ptr: str, dtype: np.dtype, ncomp: int,  # noqa: ANN001
                       count: int, out: np.ndarray) -> None:
@@ -168,6 +208,8 @@ class AccessorReader:
             raise doc.error(Code.SCHEMA, f"{sptr}/count", f"{n} sparse elements > count {count}")
         if sp.indices is None or sp.values is None:
             raise doc.error(Code.SCHEMA, sptr, "sparse needs indices and values")
+        self.decoded.charge(n * (16 + dtype.itemsize * ncomp), f"{sptr}/count",
+                            f"{n} sparse substitutions")
         ictype = sp.indices.componentType
         itype = COMPONENT_DTYPES.get(ictype) if isinstance(ictype, int) else None
         if sp.indices.componentType not in INDEX_COMPONENT_TYPES or itype is None:

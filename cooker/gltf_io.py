@@ -2,10 +2,12 @@
 
 Why this is its own stage: it is the trust boundary. Everything after it may assume that the JSON
 parsed, that each buffer is in memory with at least its declared `byteLength`, and that no URI
-left the asset's folder. Sizes are checked before anything is allocated: a GLB chunk length, a
-data URI's decoded length and an external file's size are compared with the configured limits
-first. pygltflib turns the JSON into typed records; the GLB container is parsed here so that its
-chunk lengths are bounds-checked before any slice is taken.
+left the asset's folder. Sizes are checked before anything is allocated: a GLB chunk length and
+a data URI's decoded length are compared with the configured limits first; the asset and its
+buffer files are read through `runtime.files` (regular files only, never more than the limit or
+the buffer's byteLength), so a FIFO, a device or a symlink loop is a coded error, not a hang.
+pygltflib turns the JSON into typed records; the GLB container is parsed here so that its chunk
+lengths are bounds-checked before any slice is taken.
 """
 
 from __future__ import annotations
@@ -15,7 +17,9 @@ import binascii
 import dataclasses
 import functools
 import json
+import math
 import os
+import re
 import struct
 import typing
 from dataclasses import dataclass, field
@@ -24,6 +28,8 @@ from typing import Any
 from urllib.parse import unquote
 
 from pygltflib import GLTF2, Attributes
+
+from runtime.files import FileId, FileTooLarge, read_regular, reason
 
 from .errors import Code, CookError
 
@@ -53,13 +59,56 @@ SUPPORTED_EXTENSIONS = frozenset({
 
 @dataclass(frozen=True)
 class Limits:
-    """Upper bounds on untrusted sizes; each can be raised from the CLI."""
+    """Upper bounds on untrusted sizes; each can be raised from the CLI or a validate config.
 
+    `max_memory` is the budget that the work a file declares is charged to before it is
+    allocated (`MemoryBudget`): the file, the JSON text and the Python objects it parses into,
+    the buffers, each primitive's cook and each placed instance. The default suits a machine
+    with 24 GB: a 340-byte file declaring 2^26 zero-filled vertices, or 2^26 instances, is
+    refused in milliseconds instead of taking 15 GB. The counts below bound what the budget
+    cannot see coming (objects per top-level array, nodes, elements per accessor).
+    """
+
+    max_memory: int = 4 << 30  # --max-memory
     max_file_bytes: int = 4 << 30
     max_buffer_bytes: int = 4 << 30
     max_data_uri_bytes: int = 512 << 20
     max_accessor_elements: int = 1 << 26  # 1 GiB of VEC4 floats; --max-elements raises it
     max_nodes: int = 1 << 22
+    max_objects: int = 1 << 22  # entries of any other top-level array; primitives in total
+
+
+class MemoryBudget:
+    """Bytes committed against `Limits.max_memory` by one document's load and cook.
+
+    Why estimates and not measurements: a refusal must come before the allocation it stands
+    for, so each stage charges what its declared counts will cost (per-element constants
+    measured on the cook's peak resident memory) and only then allocates.
+    """
+
+    def __init__(self, limit: int, file: str) -> None:
+        self.limit = limit
+        self.file = file
+        self.used = 0
+
+    def charge(self, nbytes: int, pointer: str, what: str) -> None:
+        """Commit `nbytes` for `what`; E_LIMIT (naming the object) when the budget is spent."""
+        if nbytes > self.limit - self.used:
+            raise CookError(Code.LIMIT, self.file, pointer,
+                            f"{what} needs ~{format_bytes(nbytes)}, more than the "
+                            f"{format_bytes(self.limit - self.used)} left of the memory budget "
+                            f"{format_bytes(self.limit)} (raise with --max-memory)")
+        self.used += nbytes
+
+
+def format_bytes(n: int) -> str:
+    """A byte count for messages: 1536 -> '1.5 KiB'."""
+    value = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if value < 1024 or unit == "TiB":
+            return f"{int(value)} B" if unit == "B" else f"{value:.1f} {unit}"
+        value /= 1024
+    raise AssertionError("unreachable")
 
 
 @dataclass
@@ -73,6 +122,15 @@ class Document:
     raw_json: dict[str, Any]
     """The JSON object as parsed, with what pygltflib does not model (validate reads it)."""
     limits: Limits = field(default_factory=Limits)
+    inputs: list[FileId] = field(default_factory=list)
+    """(st_dev, st_ino) of every file read: the asset and each external buffer. An output must
+    not be one of them (the cook refuses `-o` onto its own source or buffer)."""
+    budget: MemoryBudget | None = None
+    """What the load and the cook's stages have committed of `limits.max_memory`."""
+
+    def __post_init__(self) -> None:
+        if self.budget is None:
+            self.budget = MemoryBudget(self.limits.max_memory, str(self.path))
 
     @property
     def name(self) -> str:
@@ -87,24 +145,26 @@ def load(path: str | os.PathLike[str], limits: Limits | None = None) -> Document
     limits = limits or Limits()
     path = Path(path)
     where = str(path)
-    try:
-        size = path.stat().st_size
-        if size > limits.max_file_bytes:
-            raise CookError(Code.LIMIT, where, "", f"file is {size} bytes, limit "
-                            f"{limits.max_file_bytes}")
-        raw = path.read_bytes()
+    inputs: list[FileId] = []
+    budget = MemoryBudget(limits.max_memory, where)
+    try:  # a regular file only (a FIFO or device would block or never end), within the limit
+        raw = read_regular(path, min(limits.max_file_bytes, limits.max_memory), ids=inputs)
+    except FileTooLarge as exc:
+        raise CookError(Code.LIMIT, where, "", reason(exc)) from None
     except OSError as exc:
-        raise CookError(Code.IO_ERROR, where, "", exc.strerror or str(exc)) from None
+        raise CookError(Code.IO_ERROR, where, "", reason(exc)) from None
 
     bin_chunk: memoryview | None = None
     if raw[:4] == struct.pack("<I", GLB_MAGIC):
         json_bytes, bin_chunk = _split_glb(raw, where)
     else:
         json_bytes = raw
-    obj, gltf = _parse_json(json_bytes, where)
+    budget.charge(len(raw), "", "the file")
+    obj, gltf = _parse_json(json_bytes, where, limits, budget)
     doc = Document(path=path, gltf=gltf, buffers=[], source_bytes=raw, raw_json=obj,
-                   limits=limits)
+                   limits=limits, inputs=inputs, budget=budget)
     _check_asset(doc)
+    _charge_buffers(doc)
     doc.buffers = _load_buffers(doc, bin_chunk)
     return doc
 
@@ -140,51 +200,168 @@ def _split_glb(raw: bytes, where: str) -> tuple[bytes, memoryview | None]:
     return bytes(chunks[0][1]), (bins[0] if bins else None)
 
 
-def _parse_json(json_bytes: bytes, where: str) -> tuple[dict[str, Any], GLTF2]:
+# Bytes the parse costs per JSON token: measured with tracemalloc on json.loads plus the records
+# built from it (an empty object with its record ~430 B, a node with three keys ~800 B, a number
+# in a list ~32 B, an empty list ~64 B).
+_OBJECT_BYTES = 450
+_ARRAY_BYTES = 64
+_MEMBER_BYTES = 40
+_INT_FIELD_RANGE = (-(1 << 63), 1 << 63)  # what numpy's int64 holds; glTF needs far less
+_FLOAT32_MAX = 3.4028234663852886e38
+
+
+class _Invalid(Exception):
+    """A JSON value of the wrong type or range, found while building the records."""
+
+    def __init__(self, code: Code, pointer: str, reason: str) -> None:
+        super().__init__(reason)
+        self.code, self.pointer, self.reason = code, pointer, reason
+
+
+def json_parse_bytes(text: bytes) -> int:
+    """An upper estimate of what parsing `text` and building its records holds in memory.
+
+    Why before parsing: `json.loads` materialises every value, so 30 MB of `{},` are 10^7 dicts
+    and, as records, 4 GB. Counting the structural characters is a C-speed pass over the bytes
+    (characters inside strings count too, which can only over-estimate). The text itself is
+    held twice (the decoded document, then its string values), wider when it is not ASCII.
+    """
+    width = 1 if text.isascii() else (4 if re.search(rb"[\xf0-\xf4]", text) else 2)
+    members = text.count(b",") + text.count(b":")
+    return (len(text) * (1 + width) + _OBJECT_BYTES * text.count(b"{")
+            + _ARRAY_BYTES * text.count(b"[") + _MEMBER_BYTES * members)
+
+
+def _parse_json(json_bytes: bytes, where: str, limits: Limits, budget: MemoryBudget
+                ) -> tuple[dict[str, Any], GLTF2]:
+    budget.charge(json_parse_bytes(json_bytes), "", "parsing the JSON")
     try:
         text = json_bytes.decode("utf-8-sig")
         obj = json.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise CookError(Code.JSON_INVALID, where, "", f"not UTF-8 JSON: {exc}") from None
+    except ValueError as exc:  # an integer longer than sys.get_int_max_str_digits() digits
+        raise CookError(Code.JSON_INVALID, where, "", f"a number the JSON parser refuses: "
+                        f"{exc}") from None
     if not isinstance(obj, dict):
         raise CookError(Code.JSON_INVALID, where, "", "top-level JSON value is not an object")
-    _check_json_shape(obj, where)
+    _check_json_shape(obj, where, limits)
     try:
-        return obj, _build(GLTF2, obj)
-    except (TypeError, ValueError, AttributeError) as exc:
-        raise CookError(Code.SCHEMA, where, "", f"glTF JSON does not match the schema: "
-                        f"{type(exc).__name__}: {exc}") from None
+        return obj, _build(GLTF2, obj, "")
+    except _Invalid as exc:
+        raise CookError(exc.code, where, exc.pointer, exc.reason) from None
 
 
-def _build(cls: type, value: Any) -> Any:
-    """pygltflib's record classes built straight from the JSON values.
+def _build(cls: type, value: Any, ptr: str) -> Any:
+    """pygltflib's record classes built straight from the JSON values, each value type-checked.
 
     Why not `GLTF2.from_dict`: its dataclasses_json path costs ~2 ms per object (1.2 s of a
     1.45 s BrainStem cook went there); constructing the same dataclasses from their type hints
     is ~100x faster and yields identical objects. Unknown keys are dropped, as pygltflib does;
-    values keep their JSON types, which the stages check where they read them.
+    `null` is an absent value. Every other value must have its hint's JSON type (so
+    `doubleSided: "false"` or `alphaMode: []` is E_SCHEMA at its pointer, never truthy or a
+    crash later), integers must fit int64 and numbers float32 (all glTF numbers are float32:
+    `alphaCutoff: 1e39` must not become inf); ranges the spec adds are checked where read.
     """
     if not isinstance(value, dict):
-        raise TypeError(f"{cls.__name__} must be a JSON object, got {type(value).__name__}")
+        raise _Invalid(Code.SCHEMA, ptr, f"must be a JSON object, got {_json_type(value)}")
     kwargs = {}
     for name, (kind, inner) in _record_fields(cls).items():
         if name not in value:
             continue
         v = value[name]
-        if kind == "record" and v is not None:
-            v = _build(inner, v)
-        elif kind == "list" and v is not None:
-            if not isinstance(v, list):
-                raise TypeError(f"{cls.__name__}.{name} must be an array")
-            v = [_build(inner, item) for item in v]
+        if v is not None:
+            fptr = f"{ptr}/{name}"
+            if kind == "record":
+                v = _build(inner, v, fptr)
+            elif kind == "list":
+                if not isinstance(v, list):
+                    raise _Invalid(Code.SCHEMA, fptr, f"must be an array, got {_json_type(v)}")
+                v = [_build(inner, item, f"{fptr}/{i}") for i, item in enumerate(v)]
+            else:
+                _check_value(kind, v, fptr)
         kwargs[name] = v
     return cls(**kwargs)
+
+
+def _check_value(kind: str, v: Any, ptr: str) -> None:
+    """`v` has the JSON type of `kind` ('int', 'float', 'str', 'bool', 'object', 'any', or a
+    list of one of them: 'int[]', ...)."""
+    if kind.endswith("[]"):
+        if not isinstance(v, list):
+            raise _Invalid(Code.SCHEMA, ptr, f"must be an array, got {_json_type(v)}")
+        for i, item in enumerate(v):
+            _check_value(kind[:-2], item, f"{ptr}/{i}")
+        return
+    if kind == "int":
+        if type(v) is not int:
+            raise _Invalid(Code.SCHEMA, ptr, f"must be an integer, got {_json_type(v)}")
+        if not _INT_FIELD_RANGE[0] <= v < _INT_FIELD_RANGE[1]:
+            raise _Invalid(Code.SCHEMA, ptr, f"integer of {len(str(abs(v)))} digits is out of "
+                           "range")
+    elif kind == "float":
+        # NaN and Infinity (a Python json extension) are E_NON_FINITE where a stage reads them
+        if not (isinstance(v, float) and not math.isfinite(v)):
+            check_json_number(v, ptr)
+    elif kind == "str" and not isinstance(v, str):
+        raise _Invalid(Code.SCHEMA, ptr, f"must be a string, got {_json_type(v)}")
+    elif kind == "bool" and not isinstance(v, bool):
+        raise _Invalid(Code.SCHEMA, ptr, f"must be true or false, got {_json_type(v)}")
+    elif kind == "object" and not isinstance(v, dict):
+        raise _Invalid(Code.SCHEMA, ptr, f"must be a JSON object, got {_json_type(v)}")
+
+
+def check_json_number(v: Any, ptr: str) -> float:
+    """`v` as a float if it is a JSON number that float32 holds; raises `_Invalid` otherwise.
+
+    Why float32: the scene file stores every number the cooker reads from JSON at that
+    precision, and an integer of 400 digits would overflow numpy's float64 conversion.
+    """
+    if type(v) is not int and type(v) is not float:
+        raise _Invalid(Code.SCHEMA, ptr, f"must be a number, got {_json_type(v)}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise _Invalid(Code.NON_FINITE, ptr, f"{v!r} is not a finite number")
+    if not -_FLOAT32_MAX <= v <= _FLOAT32_MAX:
+        raise _Invalid(Code.SCHEMA, ptr, f"{_short(v)} does not fit a 32-bit float")
+    return float(v)
+
+
+def json_number(doc: Document, v: Any, ptr: str, lo: float = -_FLOAT32_MAX,
+                hi: float = _FLOAT32_MAX) -> float:
+    """A JSON number read by a stage: float32-representable and within the spec's [lo, hi]."""
+    try:
+        x = check_json_number(v, ptr)
+    except _Invalid as exc:
+        raise doc.error(exc.code, exc.pointer, exc.reason) from None
+    if not lo <= x <= hi:
+        raise doc.error(Code.SCHEMA, ptr, f"{_short(v)} is outside [{lo:g}, {hi:g}]")
+    return x
+
+
+def _short(v: int | float) -> str:
+    """A number for a message: huge integers by their digit count, not their digits."""
+    text = repr(v) if isinstance(v, float) or abs(v) < 10 ** 30 else None
+    return text or f"an integer of {len(str(abs(v)))} digits"
+
+
+def _json_type(v: Any) -> str:
+    """The JSON name of a parsed value's type, for messages."""
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return f"the boolean {str(v).lower()}"
+    if isinstance(v, int | float):
+        return f"the number {_short(v)}"
+    if isinstance(v, str):
+        return f"the string {v[:40]!r}"
+    return "an array" if isinstance(v, list) else "an object"
 
 
 @functools.cache
 def _record_fields(cls: type) -> dict[str, tuple[str, type | None]]:
     """Per field: ('record', cls) for a nested record, ('list', cls) for a list of records,
-    ('plain', None) otherwise. Primitive attributes stay a plain dict (custom names allowed)."""
+    otherwise the JSON kind `_check_value` checks, with None. Primitive attributes stay a
+    plain dict (custom names allowed); `extras` may hold any JSON value."""
     out: dict[str, tuple[str, type | None]] = {}
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -194,14 +371,30 @@ def _record_fields(cls: type) -> dict[str, tuple[str, type | None]]:
         target = hint if origin is None else (args[0] if args else None)
         if origin is typing.Union and target is not None and typing.get_origin(target) is list:
             origin, target = list, typing.get_args(target)[0]
+        elif origin is typing.Union and target is not None and typing.get_origin(target):
+            origin = typing.get_origin(target)
         is_record = dataclasses.is_dataclass(target) and target is not Attributes
         if is_record and origin is list:
             out[f.name] = ("list", target)
         elif is_record:
             out[f.name] = ("record", target)
         else:
-            out[f.name] = ("plain", None)
+            out[f.name] = (_plain_kind(f.name, origin, target), None)
     return out
+
+
+_KINDS = {int: "int", float: "float", str: "str", bool: "bool", dict: "object",
+          Attributes: "object"}
+
+
+def _plain_kind(name: str, origin: Any, target: Any) -> str:
+    if name == "extras":
+        return "any"
+    if origin is list:
+        return _KINDS.get(target, "any") + "[]"
+    if origin is dict:
+        return "object"
+    return _KINDS.get(target, "any")
 
 
 _ARRAY_PROPS = ("accessors", "bufferViews", "buffers", "meshes", "nodes", "scenes", "materials",
@@ -209,11 +402,17 @@ _ARRAY_PROPS = ("accessors", "bufferViews", "buffers", "meshes", "nodes", "scene
                 "extensionsUsed", "extensionsRequired")
 
 
-def _check_json_shape(obj: dict[str, Any], where: str) -> None:
-    """Top-level types, checked before pygltflib sees them (it coerces too much to rely on)."""
+def _check_json_shape(obj: dict[str, Any], where: str, limits: Limits) -> None:
+    """Top-level types and array sizes, checked before any record is built (pygltflib coerces
+    too much to rely on, and 10^7 nodes must be refused before 10^7 records exist)."""
+    primitives = 0
     for key in _ARRAY_PROPS:
         if key in obj and not isinstance(obj[key], list):
             raise CookError(Code.SCHEMA, where, f"/{key}", "must be an array")
+        limit = limits.max_nodes if key == "nodes" else limits.max_objects
+        if len(obj.get(key, [])) > limit:
+            raise CookError(Code.LIMIT, where, f"/{key}", f"{len(obj[key])} entries, limit "
+                            f"{limit}")
         for i, item in enumerate(obj.get(key, [])):
             if key.startswith("extensions"):
                 if not isinstance(item, str):
@@ -226,10 +425,25 @@ def _check_json_shape(obj: dict[str, Any], where: str) -> None:
         prims = mesh.get("primitives")
         if not isinstance(prims, list):
             raise CookError(Code.SCHEMA, where, f"/meshes/{i}/primitives", "must be an array")
+        primitives += len(prims)
+        if primitives > limits.max_objects:
+            raise CookError(Code.LIMIT, where, f"/meshes/{i}/primitives", f"more than "
+                            f"{limits.max_objects} primitives in all")
         for j, prim in enumerate(prims):
             if not isinstance(prim, dict) or not isinstance(prim.get("attributes"), dict):
                 raise CookError(Code.SCHEMA, where, f"/meshes/{i}/primitives/{j}",
                                 "a primitive must be an object with an attributes object")
+
+
+def _charge_buffers(doc: Document) -> None:
+    """The buffers read from files or decoded from data URIs (a GLB's BIN chunk is part of the
+    file, already charged), before they are read."""
+    assert doc.budget is not None
+    for i, b in enumerate(doc.gltf.buffers or []):
+        # what is not a valid length, or over the buffer limit, _load_buffers refuses itself
+        if b.uri is not None and type(b.byteLength) is int and (
+                0 < b.byteLength <= doc.limits.max_buffer_bytes):
+            doc.budget.charge(b.byteLength, f"/buffers/{i}/byteLength", f"buffer {i}")
 
 
 def _check_asset(doc: Document) -> None:
@@ -285,15 +499,10 @@ def _read_uri(doc: Document, uri: str, ptr: str, folder: Path, length: int) -> b
         except (binascii.Error, ValueError) as exc:
             raise doc.error(Code.URI_UNSUPPORTED, ptr, f"bad base64 payload: {exc}") from None
     target = resolve_inside(doc, uri, ptr, folder)
-    try:
-        size = target.stat().st_size
-        if size > doc.limits.max_buffer_bytes:
-            raise doc.error(Code.LIMIT, ptr, f"{target.name} is {size} bytes, limit "
-                            f"{doc.limits.max_buffer_bytes}")
-        with target.open("rb") as f:
-            return f.read(length)
+    try:  # the first byteLength bytes (<= the buffer limit, checked) of a regular file
+        return read_regular(target, length, count=length, ids=doc.inputs)
     except OSError as exc:
-        raise doc.error(Code.IO_ERROR, ptr, f"{uri}: {exc.strerror or exc}") from None
+        raise doc.error(Code.IO_ERROR, ptr, f"{uri}: {reason(exc)}") from None
 
 
 def resolve_inside(doc: Document, uri: str, ptr: str, folder: Path) -> Path:
@@ -306,7 +515,10 @@ def resolve_inside(doc: Document, uri: str, ptr: str, folder: Path) -> Path:
     if "://" in uri or ":" in rel.split("/")[0] or rel.startswith(("/", "\\")) or "\x00" in rel:
         raise doc.error(Code.URI_ESCAPE, ptr, f"{uri!r} is not a relative path inside the "
                         "asset folder")
-    target = (folder / rel).resolve()
+    try:
+        target = (folder / rel).resolve()
+    except (RuntimeError, OSError) as exc:  # Python < 3.13 raises RuntimeError on a link loop
+        raise doc.error(Code.IO_ERROR, ptr, f"{uri!r} cannot be resolved: {exc}") from None
     if not target.is_relative_to(folder):
         raise doc.error(Code.URI_ESCAPE, ptr, f"{uri!r} resolves outside the asset folder")
     return target

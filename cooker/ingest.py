@@ -6,6 +6,11 @@ the primitive: counts that disagree with POSITION's, indices out of range or equ
 primitive-restart value, NaN/Inf in any attribute the cooker stores, unknown modes and
 materials. Point and line primitives are read and checked too (a restart value there is still
 invalid glTF) but carry no triangles and are counted as skipped.
+
+Before any accessor is decoded, what the cook of every primitive will hold is estimated from
+the declared counts and charged to the document's memory budget (`plan_bytes`): a 340-byte file
+whose POSITION declares 2^26 zero-filled vertices is refused at once with E_LIMIT, as are a
+thousand primitives that each reuse one large accessor (decoded once, cooked a thousand times).
 """
 
 from __future__ import annotations
@@ -22,6 +27,16 @@ from .gltf_io import Document
 from .triangulate import TRIANGLE_MODES, TRIANGLES, triangle_list
 
 ATTRIBUTE_WIDTHS = {"POSITION": 3, "NORMAL": 3, "TANGENT": 4, "TEXCOORD_0": 2, "TEXCOORD_1": 2}
+
+# Peak resident bytes of one primitive's cook (decode, vertices, weld, order, its share of the
+# tables and the file), measured on 10^6-triangle grids: ~180 per triangle corner when the
+# primitive is unwelded for flat normals, ~180 more per corner for MikkTSpace, ~300 per vertex
+# and ~130 per triangle when it keeps its vertices. Summed over primitives: an upper bound.
+CORNER_BYTES = 180
+TANGENT_CORNER_BYTES = 180
+VERTEX_BYTES = 300
+TRIANGLE_BYTES = 130
+PRIMITIVE_BYTES = 4096  # records, stats and array headers of a primitive of any size
 
 
 @dataclass
@@ -65,16 +80,19 @@ PrimitiveErrorHandler = Callable[[str, CookError], None]
 """Called with a primitive's JSON pointer and the error that stopped reading it."""
 
 
-def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandler | None = None
-           ) -> tuple[list[list[SourcePrimitive]], IngestStats]:
+def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandler | None = None,
+           *, unweld_all: bool = False) -> tuple[list[list[SourcePrimitive]], IngestStats]:
     """All primitives of all meshes, grouped per glTF mesh, in source order.
 
     Without `on_error` the first bad primitive stops the cook (its `CookError` propagates). With
     it, each bad primitive is handed to `on_error` and left out, so that a validator reports
-    every broken primitive, not only the first.
+    every broken primitive, not only the first. `unweld_all` says that the cook's options
+    unweld and generate tangents for every primitive (flat normals, `--tangents always`): the
+    memory estimate then counts corners everywhere.
     """
     stats = IngestStats()
     n_materials = len(doc.gltf.materials or [])
+    _charge_plan(doc, reader, unweld_all)
     meshes: list[list[SourcePrimitive]] = []
     for m, mesh in enumerate(doc.gltf.meshes or []):
         prims: list[SourcePrimitive] = []
@@ -107,6 +125,42 @@ def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandle
 
 def primitive_pointer(mesh: int, primitive: int) -> str:
     return f"/meshes/{mesh}/primitives/{primitive}"
+
+
+def _charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool) -> None:
+    """Charge every primitive's estimated cook to the budget before anything is decoded."""
+    assert doc.budget is not None
+    materials = doc.gltf.materials or []
+    for m, mesh in enumerate(doc.gltf.meshes or []):
+        for p, prim in enumerate(mesh.primitives or []):
+            try:
+                cost = plan_bytes(reader, m, p, prim, materials, unweld_all)
+            except CookError:
+                continue  # an unreadable count: read_primitive reports it with its context
+            doc.budget.charge(cost, primitive_pointer(m, p), "cooking the primitive")
+
+
+def plan_bytes(reader: AccessorReader, m: int, p: int, prim: Any, materials: list[Any],
+               unweld_all: bool) -> int:
+    """Estimated peak bytes of one primitive's cook, from declared counts only (no decode)."""
+    ptr = primitive_pointer(m, p)
+    attrs = prim.attributes if isinstance(prim.attributes, dict) else vars(prim.attributes)
+    if attrs.get("POSITION") is None:
+        return PRIMITIVE_BYTES
+    vertices = reader.checked_count(attrs["POSITION"], f"{ptr}/attributes/POSITION")
+    n_idx = vertices if prim.indices is None else reader.checked_count(prim.indices,
+                                                                       f"{ptr}/indices")
+    mode = 4 if prim.mode is None else prim.mode
+    triangles = {TRIANGLES: n_idx // 3, 5: max(n_idx - 2, 0), 6: max(n_idx - 2, 0)}.get(mode, 0)
+    material = materials[prim.material] if type(prim.material) is int and (
+        0 <= prim.material < len(materials)) else None
+    needs_tangents = unweld_all or (material is not None and material.normalTexture is not None
+                                    and attrs.get("TANGENT") is None)
+    cost = PRIMITIVE_BYTES + VERTEX_BYTES * vertices
+    if unweld_all or needs_tangents or attrs.get("NORMAL") is None:
+        corners = 3 * triangles
+        return cost + corners * (CORNER_BYTES + (TANGENT_CORNER_BYTES if needs_tangents else 0))
+    return cost + TRIANGLE_BYTES * triangles
 
 
 def read_primitive(doc: Document, reader: AccessorReader, m: int, p: int, prim: Any,

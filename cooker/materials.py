@@ -19,12 +19,13 @@ from pygltflib import NormalMaterialTexture
 from runtime import format as fmt
 
 from .errors import Code
-from .gltf_io import Document
+from .gltf_io import Document, json_number
 from .ingest import SourcePrimitive
 
 _ALPHA_MODES = {"OPAQUE": fmt.AlphaMode.OPAQUE, "MASK": fmt.AlphaMode.MASK,
                 "BLEND": fmt.AlphaMode.BLEND}
 _DEFAULT_CUTOFF = 0.5  # glTF's alphaCutoff default
+_MAX_TEXCOORD = int(np.iinfo(fmt.MATERIAL_DTYPE["normal_texcoord"]).max)
 
 
 @dataclass(frozen=True)
@@ -70,14 +71,17 @@ def read_materials(doc: Document, source_meshes: list[list[SourcePrimitive]]
     infos: list[MaterialInfo] = []
     for i, m in enumerate(gl):
         ptr = f"/materials/{i}"
-        mode = m.alphaMode or "OPAQUE"
-        if mode not in _ALPHA_MODES:
+        # The loader checked each value's JSON type (alphaMode a string, doubleSided a
+        # boolean: "false" is E_SCHEMA, not true); the ranges are checked here.
+        mode = "OPAQUE" if m.alphaMode is None else m.alphaMode
+        if not isinstance(mode, str) or mode not in _ALPHA_MODES:
             raise doc.error(Code.SCHEMA, f"{ptr}/alphaMode", f"unknown alpha mode {mode!r}")
-        cutoff = _DEFAULT_CUTOFF if m.alphaCutoff is None else m.alphaCutoff
-        if not isinstance(cutoff, int | float) or not np.isfinite(cutoff) or cutoff < 0:
-            raise doc.error(Code.SCHEMA, f"{ptr}/alphaCutoff", "must be a number >= 0")
+        cutoff = _DEFAULT_CUTOFF if m.alphaCutoff is None else json_number(
+            doc, m.alphaCutoff, f"{ptr}/alphaCutoff", lo=0.0)
+        if not isinstance(m.doubleSided, bool | None):
+            raise doc.error(Code.SCHEMA, f"{ptr}/doubleSided", "must be true or false")
         texcoord = _normal_texcoord(doc, ptr, m.normalTexture)
-        table[i] = (_ALPHA_MODES[mode], cutoff, 1 if m.doubleSided else 0, texcoord,
+        table[i] = (_ALPHA_MODES[mode], cutoff, 1 if m.doubleSided is True else 0, texcoord,
                     _name_bytes(m.name))
         infos.append(MaterialInfo(has_normal_texture=m.normalTexture is not None,
                                   normal_texcoord=max(texcoord, 0)))
@@ -96,14 +100,19 @@ def _normal_texcoord(doc: Document, ptr: str,
     if normal_texture is None:
         return -1
     texcoord = 0 if normal_texture.texCoord is None else normal_texture.texCoord
-    if not isinstance(texcoord, int) or isinstance(texcoord, bool) or texcoord < 0:
-        raise doc.error(Code.SCHEMA, f"{ptr}/normalTexture/texCoord", "must be an integer >= 0")
+    if type(texcoord) is not int or not 0 <= texcoord <= _MAX_TEXCOORD:
+        raise doc.error(Code.SCHEMA, f"{ptr}/normalTexture/texCoord", f"must be an integer in "
+                        f"[0, {_MAX_TEXCOORD}] (the table's int32 field), got {texcoord!r}")
     return texcoord
 
 
 def _name_bytes(name: object) -> bytes:
-    """UTF-8, NULs removed, truncated on a character boundary to fit the fixed field."""
+    """UTF-8, NULs removed, truncated on a character boundary to fit the fixed field.
+
+    A lone UTF-16 surrogate (legal in JSON's escapes, not in UTF-8) becomes U+FFFD.
+    """
     if not isinstance(name, str):
         return b""
+    name = name.encode("utf-16", "surrogatepass").decode("utf-16", "replace")
     raw = name.replace("\x00", "").encode("utf-8")[: fmt.MATERIAL_NAME_BYTES]
     return raw.decode("utf-8", errors="ignore").encode("utf-8")

@@ -18,9 +18,15 @@ from pygltflib import Node
 
 from .accessors import AccessorReader
 from .errors import Code
-from .gltf_io import Document
+from .gltf_io import Document, json_number
 
 INSTANCING = "EXT_mesh_gpu_instancing"
+
+# Peak bytes a cook holds per placement (world matrix, its float32 copy, the instancing TRS
+# temporaries) and per mesh instance (placement x primitive: instance and TLAS rows, world
+# boxes from 8 corners, Morton keys), measured on the resident size of cooks of 10^6 instances.
+PLACEMENT_BYTES = 600
+INSTANCE_BYTES = 700
 
 
 @dataclass(frozen=True)
@@ -70,9 +76,7 @@ def trs_matrices(t: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
 def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, TraversalStats]:
     """Why: instances, TLAS entries and world AABBs all derive from these placements."""
     g = doc.gltf
-    nodes = g.nodes or []
-    if len(nodes) > doc.limits.max_nodes:
-        raise doc.error(Code.LIMIT, "/nodes", f"{len(nodes)} nodes, limit {doc.limits.max_nodes}")
+    nodes = g.nodes or []  # at most Limits.max_nodes: the loader checks the array before records
     scenes = g.scenes or []
     scene = g.scene if g.scene is not None else (0 if scenes else None)
     empty = Placements(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)), None)
@@ -138,9 +142,29 @@ def _mesh_node_worlds(doc: Document, reader: AccessorReader, index: int, node: N
     if not isinstance(exts, dict):
         raise doc.error(Code.SCHEMA, f"/nodes/{index}/extensions", "must be an object")
     inst = exts.get(INSTANCING)
+    ptr = f"/nodes/{index}"
+    copies = 1 if inst is None else _instance_count(doc, reader, index, inst)
+    # Charged before the copies' matrices exist: 256 nodes sharing one 2^18-element
+    # instancing accessor would otherwise place 2^26 instances (tens of GB) before any check.
+    primitives = len(doc.gltf.meshes[node.mesh].primitives or [])
+    assert doc.budget is not None
+    doc.budget.charge(copies * (PLACEMENT_BYTES + INSTANCE_BYTES * primitives), ptr,
+                      f"placing {copies} {'copy' if copies == 1 else 'copies'} of a mesh of "
+                      f"{primitives} primitives")
     if inst is None:
         return world[None], False
     return world @ _instancing_matrices(doc, reader, index, inst), True
+
+
+def _instance_count(doc: Document, reader: AccessorReader, node: int, ext: object) -> int:
+    """The declared copy count of an instanced node (its first attribute's accessor count),
+    read without decoding; `_instancing_matrices` checks the rest."""
+    attrs = ext.get("attributes") if isinstance(ext, dict) else None
+    for name in ("TRANSLATION", "ROTATION", "SCALE"):
+        if isinstance(attrs, dict) and name in attrs:
+            ptr = f"/nodes/{node}/extensions/{INSTANCING}/attributes/{name}"
+            return reader.count(attrs[name], ptr)
+    return 1  # no usable attribute: _instancing_matrices refuses the node
 
 
 def _check_worlds(doc: Document, node_arr: np.ndarray, world_arr: np.ndarray) -> None:
@@ -165,25 +189,26 @@ def _local_matrices(doc: Document) -> np.ndarray:
             out[i] = m.reshape(4, 4).T  # JSON is column-major
         else:
             t = _floats(doc, node.translation, 3, f"{ptr}/translation", (0.0, 0.0, 0.0))
-            r = _floats(doc, node.rotation, 4, f"{ptr}/rotation", (0.0, 0.0, 0.0, 1.0))
+            r = _floats(doc, node.rotation, 4, f"{ptr}/rotation", (0.0, 0.0, 0.0, 1.0),
+                        bound=1.0)  # the spec's range of a unit quaternion's components
             s = _floats(doc, node.scale, 3, f"{ptr}/scale", (1.0, 1.0, 1.0))
             out[i] = trs_matrices(t[None], r[None], s[None])[0]
     return out
 
 
 def _floats(doc: Document, value: object, n: int, ptr: str,
-            default: tuple[float, ...] | None = None) -> np.ndarray:
+            default: tuple[float, ...] | None = None,
+            bound: float = float(np.finfo(np.float32).max)) -> np.ndarray:
+    """`n` JSON numbers, each finite (E_NON_FINITE) and within [-bound, bound] (E_SCHEMA; the
+    default bound is float32's range: an integer of 400 digits must not reach numpy)."""
     if value is None:
         if default is None:
             raise doc.error(Code.SCHEMA, ptr, "missing")
         return np.asarray(default, dtype=np.float64)
-    if not isinstance(value, list | tuple) or len(value) != n or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+    if not isinstance(value, list | tuple) or len(value) != n:
         raise doc.error(Code.SCHEMA, ptr, f"must be an array of {n} numbers")
-    arr = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise doc.error(Code.NON_FINITE, ptr, "contains NaN or Inf")
-    return arr
+    return np.array([json_number(doc, v, f"{ptr}/{k}", -bound, bound)
+                     for k, v in enumerate(value)], dtype=np.float64)
 
 
 def _instancing_matrices(doc: Document, reader: AccessorReader, node: int,
