@@ -102,7 +102,9 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         doc = load(input_path, options.limits)
         reader = AccessorReader(doc)
     with timer.stage("ingest"):
-        source_meshes, ingest_stats = ingest(doc, reader)
+        source_meshes, ingest_stats = ingest(
+            doc, reader, unweld_all=options.vertex.tangents == "always"
+            or options.fixups.normals == "flat")
     with timer.stage("traverse"):
         placements, traversal_stats = traverse(doc, reader)
     if traversal_stats.scene is None:

@@ -19,6 +19,7 @@ from . import format as fmt
 from .checks import TABLE_KINDS, SceneCode, SceneFormatError, check_tables, decode_metadata
 from .container import unpack
 from .culling import cull, extract_frustum
+from .files import open_regular
 
 __all__ = ["Scene", "SceneFormatError", "VertexAttribute", "VertexBinding",
            "attribute_descriptions", "binding_description", "open"]
@@ -144,13 +145,14 @@ def open(path: str | os.PathLike[str], *, verify_checksums: bool = True) -> Scen
     """
     path = Path(path)
     try:
-        with path.open("rb") as f:
-            st = os.fstat(f.fileno())
+        # A regular file only, opened without blocking: a FIFO or a device is refused, not
+        # waited on; the mapping is of the descriptor that was checked.
+        with open_regular(path) as (fd, st):
             # An empty file cannot be mapped; `unpack` refuses it as shorter than the header.
-            buf: mmap.mmap | bytes = (mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            buf: mmap.mmap | bytes = (mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
                                       if st.st_size else b"")
-    except OSError as exc:
-        raise SceneFormatError(path, f"cannot read: {exc.strerror or exc}",
+    except (OSError, ValueError) as exc:  # ValueError: mmap of a file emptied since fstat
+        raise SceneFormatError(path, f"cannot read: {getattr(exc, 'strerror', None) or exc}",
                                SceneCode.IO) from None
     header, sections, views = unpack(path, buf, verify_checksums)
     check_tables(views, path)

@@ -12,10 +12,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from runtime.files import read_regular
+
 from ..findings import CODES, Severity
 from ..gltf_io import Limits
 
 CONFIG_KEYS = frozenset({"ignore", "fail_on", "limits", "cook", "max_locations"})
+MAX_CONFIG_BYTES = 1 << 20
+"""A config is a few lines written by hand; a larger file (or a device) is refused unread."""
 
 
 class ConfigError(ValueError):
@@ -40,7 +44,7 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Parse a JSON or TOML config file (by suffix; .toml is TOML, anything else JSON)."""
     path = Path(path)
     try:
-        text = path.read_bytes()
+        text = read_regular(path, MAX_CONFIG_BYTES)
     except OSError as exc:
         raise ConfigError(f"cannot read config {path}: {exc.strerror or exc}") from None
     try:
