@@ -336,36 +336,44 @@ class LocalExecutor:
     """`workers` processes on this machine (1: in this process, no pool at all).
 
     Workers start from a fork server that has imported the cooker once, so each costs a fork,
-    not an interpreter start. A crashed worker breaks the pool: the jobs it took down with it
-    are re-run one at a time, each alone in a fresh process, so only an asset that kills its
-    process every time is reported (E_WORKER) and the innocent ones complete.
+    not an interpreter start. A crashed worker breaks the pool and fails every job not yet
+    done: those run again in a fresh pool, and what a second crash takes down runs one job at a
+    time, each alone in a fresh process, so only an asset that kills its process every time is
+    reported (E_WORKER) and the innocent ones complete.
     """
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None,
+                 fn: Callable[[Job, str | None], JobResult] | None = None) -> None:
         self.workers = max(1, workers or os.cpu_count() or 1)
+        self.fn = fn or run_job
+        """What runs each job: `run_job`, or a picklable stand-in (tests crash workers)."""
 
     def results(self, jobs: Sequence[Job], cache_dir: str | None
                 ) -> Iterator[tuple[int, JobResult]]:
         if self.workers == 1 or len(jobs) <= 1:
             for i, job in enumerate(jobs):
-                yield i, run_job(job, cache_dir)
+                yield i, self.fn(job, cache_dir)
             return
-        lost: list[int] = []
-        yield from self._pool(range(len(jobs)), jobs, cache_dir, min(self.workers, len(jobs)),
-                              lost)
-        for i in lost:  # each alone: a second death is the asset's, not a neighbour's
+        pending: Sequence[int] = range(len(jobs))
+        for _ in range(2):  # a full pool, then one more for what a crash took down with it
+            lost: list[int] = []
+            yield from self._pool(pending, jobs, cache_dir, min(self.workers, len(pending)),
+                                  lost)
+            if not lost:
+                return
+            pending = lost
+        for i in pending:  # each alone: a death now is the asset's, not a neighbour's
             again: list[int] = []
             yield from self._pool([i], jobs, cache_dir, 1, again)
             if again:
                 yield i, worker_died_result(jobs[i], "the worker process exited abruptly")
 
-    @staticmethod
-    def _pool(indices: Sequence[int] | range, jobs: Sequence[Job], cache_dir: str | None,
+    def _pool(self, indices: Sequence[int] | range, jobs: Sequence[Job], cache_dir: str | None,
               workers: int, lost: list[int]) -> Iterator[tuple[int, JobResult]]:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
         try:
             futures: dict[Future[JobResult], int] = {
-                pool.submit(run_job, jobs[i], cache_dir): i for i in indices}
+                pool.submit(self.fn, jobs[i], cache_dir): i for i in indices}
             for fut in as_completed(futures):
                 i = futures[fut]
                 try:

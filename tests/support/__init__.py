@@ -20,6 +20,12 @@ Modules:
 * `tangent_oracle`: the files of the reference MikkTSpace output and how to line them up with
   the corpus.
 * `fuzz`: the mutation fuzzer run by `make fuzz` (`python -m tests.support.fuzz`).
+* `scenes`: editable tables of a cooked file, seed scenes, and the verdicts of `runtime.open`,
+  `validate` and `inspect` on one file, with the rule by which they must agree.
+* `scene_fuzz`: the structure-aware `.hscene` fuzzer run by `make fuzz` (fields rewritten,
+  CRCs recomputed; `python -m tests.support.scene_fuzz`).
+* `builds`: source trees for the build tests and benchmark, a job runner that kills its worker
+  process, and comparisons of output trees and reports.
 * `files`: hostile file-system entries (FIFO, device links, loops, sockets), the atomic writer's
   leftover temporaries, and a CLI runner with a timeout so that a blocking open fails fast.
 """
