@@ -43,7 +43,7 @@ def cached_cook(source: Path, output: Path, options: CookOptions, cache_dir: Pat
     inputs = key = None
     try:
         inputs = cache.read_inputs(source, options.limits.max_file_bytes,
-                                   options.limits.max_buffer_bytes)
+                                   options.limits.max_buffer_bytes, options.limits.max_memory)
         key = cache.cache_key(inputs, options.canonical()) if cache_dir is not None else None
     except cache.InputsUnknown:
         pass  # the cook reads the file itself and reports what is wrong with it

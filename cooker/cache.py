@@ -90,7 +90,7 @@ class InputsUnknown(Exception):
 
 
 def read_inputs(source: str | os.PathLike[str], max_file_bytes: int = 4 << 30,
-                max_buffer_bytes: int = 4 << 30) -> Inputs:
+                max_buffer_bytes: int = 4 << 30, max_memory: int = 4 << 30) -> Inputs:
     """The files a cook of `source` reads and the SHA-256 over their bytes.
 
     Buffers resolve exactly as the cook resolves them (`gltf_io.resolve_inside`), so the key
@@ -98,15 +98,17 @@ def read_inputs(source: str | os.PathLike[str], max_file_bytes: int = 4 << 30,
     (a change past a buffer's `byteLength` only costs a miss). Only regular files are opened,
     non-blocking, and every read is bounded by the limit.
     """
-    from .gltf_io import GLB_MAGIC, resolve_inside
+    from .gltf_io import GLB_MAGIC, json_parse_bytes, resolve_inside
 
     source = Path(source)
-    raw = _read_regular(source, max_file_bytes)
+    raw = _read_regular(source, min(max_file_bytes, max_memory))
     h = hashlib.sha256(KEY_DOMAIN)
     h.update(source.name.encode("utf-8", "surrogateescape") + b"\0")
     _update(h, raw)
     files = [source]
     json_bytes = _glb_json(raw) if raw[:4] == GLB_MAGIC.to_bytes(4, "little") else raw
+    if json_parse_bytes(json_bytes) > max_memory:  # the cook refuses it unparsed (E_LIMIT)
+        raise InputsUnknown(f"{source}: the JSON is too large to parse within the budget")
     try:
         obj = json.loads(json_bytes.decode("utf-8-sig"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:

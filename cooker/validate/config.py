@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -69,8 +70,29 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return data
 
 
+def parse_size(text: str | int) -> int:
+    """A byte count as the CLI and configs write it: 4294967296, 4G, 4GiB, 512M, 64k (binary
+    units). Raises `ValueError` for anything else or a size below 1 MiB (nothing can be cooked
+    in less, and a typo like `--max-memory 4` must not read as four bytes)."""
+    if isinstance(text, int) and not isinstance(text, bool):
+        value = text
+    else:
+        match = _SIZE.fullmatch(str(text).strip())
+        if match is None:
+            raise ValueError(f"{text!r} is not a size (e.g. 4G, 512M, 1073741824)")
+        value = int(match[1]) << _UNIT_SHIFT[(match[2] or "").lower()[:1]]
+    if value < 1 << 20:
+        raise ValueError(f"{text!r} is below the smallest budget, 1M")
+    return value
+
+
+_SIZE = re.compile(r"(\d{1,15})\s*([kKmMgGtT](?:i?[bB])?|[bB])?")
+_UNIT_SHIFT = {"": 0, "b": 0, "k": 10, "m": 20, "g": 30, "t": 40}
+
+
 def make_config(file_values: dict[str, Any] | None = None, *, fail_on: str | None = None,
-                ignore: tuple[str, ...] = (), max_elements: int | None = None) -> ValidateConfig:
+                ignore: tuple[str, ...] = (), max_elements: int | None = None,
+                max_memory: int | None = None) -> ValidateConfig:
     """Config file values, then command-line values on top (CLI wins; ignore lists add up)."""
     v = dict(file_values or {})
     try:
@@ -89,6 +111,8 @@ def make_config(file_values: dict[str, Any] | None = None, *, fail_on: str | Non
     limits = _limits(v.get("limits", {}))
     if max_elements is not None:
         limits = replace(limits, max_accessor_elements=max_elements)
+    if max_memory is not None:
+        limits = replace(limits, max_memory=max_memory)
     cook = v.get("cook", True)
     max_loc = v.get("max_locations", 5)
     if not isinstance(cook, bool) or not isinstance(max_loc, int) or max_loc < 0:
@@ -99,6 +123,11 @@ def make_config(file_values: dict[str, Any] | None = None, *, fail_on: str | Non
 
 def _limits(values: object) -> Limits:
     names = {f.name for f in fields(Limits)}
+    if isinstance(values, dict) and isinstance(values.get("max_memory"), str):
+        try:  # the budget may be written as the CLI writes it: "4G"
+            values = {**values, "max_memory": parse_size(values["max_memory"])}
+        except ValueError as exc:
+            raise ConfigError(f"limits.max_memory: {exc}") from None
     if not isinstance(values, dict) or set(values) - names or not all(
             isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in values.values()):
         raise ConfigError(f"limits must map {sorted(names)} to integers >= 1")
