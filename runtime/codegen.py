@@ -269,6 +269,35 @@ def _c_generated_reader_tables() -> str:
             + f"static const char hscene_double_overflow_[] = \"{threshold}\";\n")
 
 
+_METADATA_KINDS = ("object", "array", "string", "count", "atlas")
+
+
+def _c_metadata_rules() -> str:
+    """`runtime.checks.METADATA_KEYS` and the atlas record's fields as C tables."""
+    kinds = "\n".join(f"#define HSCENE_META_{k.upper()}_ {i}"
+                      for i, k in enumerate(_METADATA_KINDS))
+    rules = []
+    for pattern, kind in checks.METADATA_KEYS:
+        if kind not in _METADATA_KINDS:
+            raise CodegenError(f"metadata kind {kind!r} has no C check")
+        parts = pattern.split("/")[1:]
+        if len(parts) > 6 or any(not p.isascii() or '"' in p or "\\" in p for p in parts):
+            raise CodegenError(f"metadata pattern {pattern!r} does not fit the C rule table")
+        cells = ", ".join(f'"{p}"' for p in parts)
+        rules.append(f"    {{{len(parts)}, HSCENE_META_{kind.upper()}_, {{{cells}}}}},")
+    fields = []
+    for name, test in checks._ATLAS_FIELDS.items():
+        number = {checks._is_count: 0, checks._is_number: 1}.get(test)
+        if number is None:
+            raise CodegenError(f"atlas field {name}: no C check for {test}")
+        fields.append(f'    {{"{name}", {number}}},')
+    return (kinds + "\n\nstatic const struct { unsigned parts; int kind; const char *part[6]; } "
+            f"hscene_meta_rules_[{len(rules)}] = {{\n" + "\n".join(rules) + "\n};\n\n"
+            "/* Fields of an atlas record: 0 a count (integer >= 0), 1 any number. */\n"
+            "static const struct { const char *name; int number; } "
+            f"hscene_atlas_fields_[{len(fields)}] = {{\n" + "\n".join(fields) + "\n};\n")
+
+
 def _c_error_names() -> str:
     cases = "\n".join(f"    case {c}: return \"{s}\";" for c, _, s in error_codes())
     return ("const char *hscene_error_name(int code)\n{\n    switch (code) {\n"
@@ -293,6 +322,7 @@ def c_header() -> str:
     lines.append("#ifdef HSCENE_IMPLEMENTATION")
     lines.append(_IMPL_INCLUDES)
     lines.append(_c_generated_reader_tables())
+    lines.append(_c_metadata_rules())
     lines.append(_c_error_names())
     lines.append(_READER)
     lines.append("#endif /* HSCENE_IMPLEMENTATION */")
@@ -370,6 +400,7 @@ _IMPL_INCLUDES = """\
 #ifndef HSCENE_IMPLEMENTATION_DONE_
 #define HSCENE_IMPLEMENTATION_DONE_
 #include <fcntl.h>
+#include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
@@ -849,8 +880,283 @@ static int hscene_json_object_(const uint8_t *s, size_t n)
     }
 }
 
+/* --- the known keys (runtime.checks.METADATA_KEYS), on a document already validated ---- */
+
+static long hscene_hex4_(const uint8_t *s)
+{
+    long v = 0;
+    int k;
+    for (k = 0; k < 4; k++)
+        v = v * 16 + (s[k] <= '9' ? s[k] - '0' : (s[k] | 0x20) - 'a' + 10);
+    return v;
+}
+
+/* The next code point of the JSON string at *p (inside its quotes, escapes decoded, a
+   surrogate pair escape combined as Python's json combines it); -1 at the closing quote. */
+static long hscene_code_point_(const uint8_t **p)
+{
+    const uint8_t *s = *p;
+    long cp;
+    if (*s == '"')
+        return -1;
+    if (*s == '\\') {
+        static const char from[] = "\"\\/bfnrt", to[] = "\"\\/\b\f\n\r\t";
+        if (s[1] != 'u') {
+            *p = s + 2;
+            return (long)(uint8_t)to[strchr(from, s[1]) - from];
+        }
+        cp = hscene_hex4_(s + 2);
+        *p = s + 6;
+        if (cp >= 0xd800 && cp <= 0xdbff && s[6] == '\\' && s[7] == 'u') {
+            long low = hscene_hex4_(s + 8);
+            if (low >= 0xdc00 && low <= 0xdfff) {
+                *p = s + 12;
+                return 0x10000 + ((cp - 0xd800) << 10) + (low - 0xdc00);
+            }
+        }
+        return cp;
+    }
+    if (*s < 0x80) { *p = s + 1; return *s; }
+    if (*s < 0xe0) { *p = s + 2; return ((long)(s[0] & 0x1f) << 6) | (s[1] & 0x3f); }
+    if (*s < 0xf0) {
+        *p = s + 3;
+        return ((long)(s[0] & 0x0f) << 12) | ((long)(s[1] & 0x3f) << 6) | (s[2] & 0x3f);
+    }
+    *p = s + 4;
+    return ((long)(s[0] & 0x07) << 18) | ((long)(s[1] & 0x3f) << 12) | ((long)(s[2] & 0x3f) << 6)
+           | (s[3] & 0x3f);
+}
+
+/* Decoded comparison of two JSON strings (each at its opening quote). */
+static int hscene_key_cmp_(const uint8_t *a, const uint8_t *b)
+{
+    a++;
+    b++;
+    for (;;) {
+        long x = hscene_code_point_(&a), y = hscene_code_point_(&b);
+        if (x != y)
+            return x < y ? -1 : 1;
+        if (x < 0)
+            return 0;
+    }
+}
+
+static int hscene_key_is_(const uint8_t *key, const char *word)
+{
+    long c;
+    key++;
+    while ((c = hscene_code_point_(&key)) >= 0)
+        if (c != (uint8_t)*word++)
+            return 0;
+    return *word == 0;
+}
+
+/* The end of the value (or string) that starts at s[i]: the document is valid JSON. */
+static size_t hscene_skip_(const uint8_t *s, size_t i)
+{
+    size_t depth = 0;
+    do {
+        if (s[i] == '"') {
+            for (i++; s[i] != '"'; i++)
+                if (s[i] == '\\')
+                    i++;
+            i++;
+        } else if (s[i] == '{' || s[i] == '[') {
+            depth++;
+            i++;
+        } else if (s[i] == '}' || s[i] == ']') {
+            depth--;
+            i++;
+        } else if (depth) {
+            i++;
+        } else {
+            while (!strchr(",}] \t\r\n", s[i]))
+                i++;
+        }
+    } while (depth);
+    return i;
+}
+
+static size_t hscene_skip_ws_(const uint8_t *s, size_t i)
+{
+    while (s[i] == ' ' || s[i] == '\t' || s[i] == '\n' || s[i] == '\r')
+        i++;
+    return i;
+}
+
+/* The members of the object (or elements of the array) whose bracket is at s[at]. */
+typedef struct hscene_members_ {
+    const uint8_t *s;
+    size_t i;
+    int object;
+} hscene_members_;
+
+static hscene_members_ hscene_members_begin_(const uint8_t *s, size_t at)
+{
+    hscene_members_ m;
+    m.s = s;
+    m.i = at + 1;
+    m.object = s[at] == '{';
+    return m;
+}
+
+/* The next member's key (0 in an array) and value positions; 0 after the last. */
+static int hscene_members_next_(hscene_members_ *m, size_t *key, size_t *value)
+{
+    const uint8_t *s = m->s;
+    size_t i = hscene_skip_ws_(s, m->i);
+    if (s[i] == ',')
+        i = hscene_skip_ws_(s, i + 1);
+    if (s[i] == '}' || s[i] == ']')
+        return 0;
+    *key = 0;
+    if (m->object) {
+        *key = i;
+        i = hscene_skip_ws_(s, hscene_skip_(s, i)); /* at the colon */
+        i = hscene_skip_ws_(s, i + 1);
+    }
+    *value = i;
+    m->i = hscene_skip_(s, i);
+    return 1;
+}
+
+/* The value of the last member named `word` (a dict keeps the last of duplicate keys), or 0. */
+static size_t hscene_last_(const uint8_t *s, size_t object, const char *word, size_t *key_at)
+{
+    hscene_members_ m = hscene_members_begin_(s, object);
+    size_t key, value, found = 0;
+    while (hscene_members_next_(&m, &key, &value))
+        if (hscene_key_is_(s + key, word)) {
+            found = value;
+            *key_at = key;
+        }
+    return found;
+}
+
+static int hscene_is_count_(const uint8_t *s, size_t v)
+{
+    size_t end = hscene_skip_(s, v), k;
+    int zero = 1;
+    if (!(s[v] == '-' || (s[v] >= '0' && s[v] <= '9')))
+        return 0;
+    for (k = v; k < end; k++) {
+        if (s[k] == '.' || s[k] == 'e' || s[k] == 'E')
+            return 0;
+        if (s[k] >= '1' && s[k] <= '9')
+            zero = 0;
+    }
+    return s[v] != '-' || zero; /* -0 is the integer 0 */
+}
+
+static int hscene_is_number_(const uint8_t *s, size_t v)
+{
+    return s[v] == '-' || (s[v] >= '0' && s[v] <= '9');
+}
+
+/* The key of an atlas: a decimal mesh index, 1 to 10 ASCII digits. */
+static int hscene_atlas_key_(const uint8_t *key)
+{
+    long c;
+    int n = 0;
+    key++;
+    while ((c = hscene_code_point_(&key)) >= 0)
+        if (c < '0' || c > '9' || ++n > 10)
+            return 0;
+    return n > 0;
+}
+
+static int hscene_kind_ok_(const uint8_t *s, int kind, size_t key, size_t v)
+{
+    size_t k, at;
+    switch (kind) {
+    case HSCENE_META_OBJECT_: return s[v] == '{';
+    case HSCENE_META_ARRAY_: return s[v] == '[';
+    case HSCENE_META_STRING_: return s[v] == '"';
+    case HSCENE_META_COUNT_: return hscene_is_count_(s, v);
+    default:
+        if (!key || !hscene_atlas_key_(s + key) || s[v] != '{')
+            return 0;
+        for (k = 0; k < sizeof hscene_atlas_fields_ / sizeof hscene_atlas_fields_[0]; k++) {
+            size_t f = hscene_last_(s, v, hscene_atlas_fields_[k].name, &at);
+            if (!f || !(hscene_atlas_fields_[k].number ? hscene_is_number_(s, f)
+                                                       : hscene_is_count_(s, f)))
+                return 0;
+        }
+        return 1;
+    }
+}
+
+typedef struct hscene_member_ {
+    const uint8_t *key;
+    size_t index, key_at, value;
+} hscene_member_;
+
+static int hscene_member_cmp_(const void *a, const void *b)
+{
+    const hscene_member_ *x = (const hscene_member_ *)a, *y = (const hscene_member_ *)b;
+    int c = hscene_key_cmp_(x->key, y->key);
+    return c ? c : (x->index < y->index ? -1 : 1);
+}
+
+static int hscene_match_(const uint8_t *s, unsigned rule, unsigned part, size_t key, size_t v);
+
+/* Every distinct key's last member of the object at s[v] against the rest of the rule:
+   sorted by key, then position, so that the last of each run of equal keys is the dict's. */
+static int hscene_match_members_(const uint8_t *s, unsigned rule, unsigned part, size_t v)
+{
+    hscene_members_ m = hscene_members_begin_(s, v);
+    hscene_member_ *all;
+    size_t n = 0, k, key, value;
+    int ok = 1;
+    while (hscene_members_next_(&m, &key, &value))
+        n++;
+    if (!n)
+        return 1;
+    all = (hscene_member_ *)malloc(n * sizeof *all);
+    if (!all)
+        return -1;
+    m = hscene_members_begin_(s, v);
+    for (k = 0; hscene_members_next_(&m, &key, &value); k++) {
+        all[k].key = s + key;
+        all[k].index = k;
+        all[k].key_at = key;
+        all[k].value = value;
+    }
+    qsort(all, n, sizeof *all, hscene_member_cmp_);
+    for (k = 0; k < n && ok == 1; k++)
+        if (k + 1 == n || hscene_key_cmp_(all[k].key, all[k + 1].key) != 0)
+            ok = hscene_match_(s, rule, part + 1, all[k].key_at, all[k].value);
+    free(all);
+    return ok;
+}
+
+/* 1 when every node of rule `rule` below the value at s[v] (parts from `part` on) has its
+   kind, 0 when one has not, -1 when memory ran out; as runtime.checks._matches walks. */
+static int hscene_match_(const uint8_t *s, unsigned rule, unsigned part, size_t key, size_t v)
+{
+    const char *name = hscene_meta_rules_[rule].part[part];
+    if (part == hscene_meta_rules_[rule].parts)
+        return hscene_kind_ok_(s, hscene_meta_rules_[rule].kind, key, v);
+    if (s[v] == '{' && strcmp(name, "*") == 0)
+        return hscene_match_members_(s, rule, part, v);
+    if (s[v] == '{') {
+        size_t at = 0, found = hscene_last_(s, v, name, &at);
+        return found ? hscene_match_(s, rule, part + 1, at, found) : 1;
+    }
+    if (s[v] == '[' && strcmp(name, "*") == 0) {
+        hscene_members_ m = hscene_members_begin_(s, v);
+        size_t element, value;
+        int ok = 1;
+        while (ok == 1 && hscene_members_next_(&m, &element, &value))
+            ok = hscene_match_(s, rule, part + 1, 0, value);
+        return ok;
+    }
+    return 1;
+}
+
 static int hscene_check_metadata_(hscene_file *out)
 {
+    unsigned rule;
     if (out->metadata_size > HSCENE_MAX_METADATA_BYTES)
         HSCENE_FAIL_(HSCENE_E_METADATA, "metadata section larger than a reader decodes");
     if (!hscene_utf8_(out->metadata, out->metadata_size))
@@ -858,6 +1164,13 @@ static int hscene_check_metadata_(hscene_file *out)
     if (!hscene_json_object_(out->metadata, out->metadata_size))
         HSCENE_FAIL_(HSCENE_E_METADATA, "metadata section is not a JSON object within the "
                                         "reader's bounds (depth, integers, finite numbers)");
+    for (rule = 0; rule < sizeof hscene_meta_rules_ / sizeof hscene_meta_rules_[0]; rule++) {
+        int ok = hscene_match_(out->metadata, rule, 0, 0, hscene_skip_ws_(out->metadata, 0));
+        if (ok < 0)
+            HSCENE_FAIL_(HSCENE_E_IO, "out of memory checking the metadata keys");
+        if (!ok)
+            HSCENE_FAIL_(HSCENE_E_METADATA, "a known metadata key has the wrong kind of value");
+    }
     return HSCENE_OK;
 }
 

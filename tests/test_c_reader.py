@@ -298,6 +298,49 @@ METADATA_CASES: dict[str, bytes] = {
     "NUL outside": b"{}\x00",
 }
 
+_ATLAS = b'{"width":1,"height":2,"charts":3,"utilisation":0.5}'
+METADATA_KEY_CASES: dict[str, bytes] = {
+    "source a number": b'{"source":1}',
+    "source fixed by a later duplicate": b'{"source":1,"source":"x"}',
+    "source broken by a later duplicate": b'{"source":"x","source":1}',
+    "escaped key": b'{"\\u0073ource":1}',
+    "non-ASCII key": '{"sourc\u00e9":1,"sourcé":2}'.encode(),
+    "cooker an array": b'{"cooker":[]}',
+    "options order a number": b'{"options":{"order":1}}',
+    "stats member not an object": b'{"stats":{"a":1}}',
+    "stats member shadowed": b'{"stats":{"a":1,"a":{}}}',
+    "stats member shadowed by a surrogate pair": '{"stats":{"\\ud83d\\ude00":1,"😀":{}}}'.encode(),
+    "stats member last broken": b'{"stats":{"a":{},"b":{},"a":2}}',
+    "count negative": b'{"stats":{"compile":{"tlas_duplicates_dropped":-1}}}',
+    "count minus zero": b'{"stats":{"weld":{"dropped_degenerate_triangles":-0}}}',
+    "count a float": b'{"stats":{"ingest":{"skipped_primitives":1.0}}}',
+    "count a boolean": b'{"stats":{"vertices":{"flat_normal_primitives":true}}}',
+    "count fine": b'{"stats":{"vertices":{"flat_normal_primitives":7}}}',
+    "atlas": b'{"stats":{"prepare":{"atlases":{"0":' + _ATLAS + b',"12":' + _ATLAS + b"}}}}",
+    "atlas key not digits": b'{"stats":{"prepare":{"atlases":{"x":' + _ATLAS + b"}}}}",
+    "atlas key 11 digits": b'{"stats":{"prepare":{"atlases":{"12345678901":' + _ATLAS + b"}}}}",
+    "atlas key empty": b'{"stats":{"prepare":{"atlases":{"":' + _ATLAS + b"}}}}",
+    "atlas key escaped digit": b'{"stats":{"prepare":{"atlases":{"\\u0031":' + _ATLAS + b"}}}}",
+    "atlas key non-ASCII digit": '{"stats":{"prepare":{"atlases":{"\u0663":'.encode() + _ATLAS
+                                 + b"}}}}",
+    "atlas field missing": b'{"stats":{"prepare":{"atlases":{"0":{"width":1,"height":2,'
+                           b'"utilisation":1}}}}}',
+    "atlas utilisation a boolean": b'{"stats":{"prepare":{"atlases":{"0":{"width":1,"height":2,'
+                                   b'"charts":3,"utilisation":false}}}}}',
+    "atlas utilisation an integer": b'{"stats":{"prepare":{"atlases":{"0":{"width":1,'
+                                    b'"height":2,"charts":3,"utilisation":-1}}}}}',
+    "atlas field fixed by a duplicate": b'{"stats":{"prepare":{"atlases":{"0":{"width":"x",'
+                                        b'"width":1,"height":2,"charts":3,"utilisation":0}}}}}',
+    "atlases an array": b'{"stats":{"prepare":{"atlases":[]}}}',
+    "prepare an array": b'{"stats":{"prepare":[]}}',
+    "primitives an object": b'{"primitives":{}}',
+    "primitive not an object": b'{"primitives":[{},1]}',
+    "primitive tangents a number": b'{"primitives":[{"tangents":"mikktspace"},{"tangents":1}]}',
+    "warnings": b'{"warnings":["a","b"]}',
+    "warning a number": b'{"warnings":["a",1]}',
+    "unknown keys of any kind": b'{"other":{"source":1},"options":{"x":[1]}}',
+}
+
 
 def _write(folder: Path, name: str, data: bytes) -> Path:
     path = folder / f"{name.replace(' ', '_').replace('/', '_')}.hscene"
@@ -321,12 +364,12 @@ def test_c_reader_refuses_each_table_break_with_the_runtime_code(
 def test_c_reader_decides_metadata_as_runtime_open(
         dump: Callable[[list[Path]], list[str]], tmp_path: Path) -> None:
     paths = []
-    for name, text in METADATA_CASES.items():
+    for name, text in {**METADATA_CASES, **METADATA_KEY_CASES}.items():
         tables = synthetic_tables()
         tables[K.METADATA] = np.frombuffer(text, np.uint8)
         paths.append(_write(tmp_path, name, packed(tables)))
     codes = [python_line(p).split()[0] for p in paths]
-    assert codes.count("OK") >= 10 and codes.count("E_HSCENE_METADATA") >= 20
+    assert codes.count("OK") >= 20 and codes.count("E_HSCENE_METADATA") >= 40
     compare(dump, paths)
 
 
