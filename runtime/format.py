@@ -342,9 +342,8 @@ assert PUSH_CONSTANTS_DTYPE.itemsize == 32
 
 if __name__ == "__main__":
     # `python -m runtime.format --emit-c [PATH]` / `--emit-glsl [PATH]`: runtime.codegen writes
-    # the C header and reader and the GLSL include from this module's definitions.
-    import sys
+    # the C header and reader and the GLSL include from this module's definitions. It is run as
+    # a script, not imported: codegen imports this module, which imports nothing of the runtime.
+    import runpy
 
-    from runtime.codegen import main
-
-    sys.exit(main())
+    runpy.run_module("runtime.codegen", run_name="__main__", alter_sys=True)
