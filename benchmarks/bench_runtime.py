@@ -3,14 +3,15 @@
 Measured on whatever `runtime.Device()` picks (HIMALAYA_DEVICE=lavapipe|gpu overrides):
 
 * upload GiB/s: vertex + index bytes over the host copy's own span (preadv from the file into
-  mapped buffer memory on worker threads; also the copy out of the mapping, 1 and N threads);
+  mapped buffer memory on worker threads, each chunk checked as it lands: indices against their
+  mesh, vertices finite, and the CRC-32 where `runtime.open` verified it; 1 and N threads);
 * BLAS M triangles/s: triangles over the one batched build submission (submit to fence);
 * TLAS M instances/s: instances over the TLAS build submission, plus the host patch time;
 * trace M rays/s: one dispatch of a camera's rays (submit to fence), and the whole `trace` call;
 * load / raw build: the whole `device.load` over the two build submissions (goal <= 1.25), warm
-  (the device's pooled scratch/build storage reused), cold (pool released first) and
-  "before-like" (full re-validation and a one-thread copy out of the mapping, as loads did
-  before they trusted `runtime.open` and read the file);
+  (the device's pooled scratch/build storage reused), cold (pool released first), with the
+  CRCs verified again on the copy (a scene opened with `verify_checksums=True`), and from
+  arrays (every view replaced by a private copy: what a scene not from `runtime.open` costs);
 * build time vs trace time vs memory for fast-trace, fast-build and compacted builds (chart).
 
 The scenes are synthetic and spatially ordered (grid patches, instances in row order), as the
@@ -101,14 +102,14 @@ def _load_and_trace(device: Any, scene: Any, rays: tuple[np.ndarray, np.ndarray]
     }
 
 
-def _upload_modes(device: Any, scene: Any) -> dict:
-    """The host copy alone, by source and thread count (loads without tracing)."""
+def _upload_modes(device: Any, scenes: dict[str, Any]) -> dict:
+    """The checked host copy alone, by source and thread count (loads without tracing)."""
     out = {}
-    for upload in ("auto", "mapping"):
+    for name, scene in scenes.items():
         for threads in (1, 0):
-            gpu = device.load(scene, upload=upload, upload_threads=threads)
+            gpu = device.load(scene, upload_threads=threads)
             st = gpu.stats
-            out[f"{st['upload_source']}_{st['upload_threads']}t"] = {
+            out[f"{name}_{st['upload_threads']}t"] = {
                 "upload_gib_per_s": st["upload_gib_per_s"],
                 "upload_copy_s": st["times"]["upload_copy_s"],
                 "upload_wait_s": st["times"]["upload_wait_s"],
@@ -148,12 +149,17 @@ def run(out_dir: Path, quick: bool) -> dict:
                               for name, opts in variants.items()}
         device.release_transient()
         result["variants"]["default_cold"] = _load_and_trace(device, terrain, rays)
-        legacy = runtime.open(terrain_path, verify_checksums=False)
-        legacy.verified = None  # as if not from runtime.open: the full validation runs
-        result["variants"]["before_like"] = _load_and_trace(device, legacy, rays,
-                                                            upload="mapping", upload_threads=1)
-        legacy.close()
-        result["upload_modes"] = _upload_modes(device, terrain)
+        crc = runtime.open(terrain_path)
+        result["variants"]["checksums"] = _load_and_trace(device, crc, rays)
+        arrays = runtime.open(terrain_path, verify_checksums=False)
+        for name in fmt.SECTION_ATTRIBUTES.values():
+            if name != "metadata":  # replaced views: copied from the arrays, checked as copied
+                setattr(arrays, name, np.array(getattr(arrays, name)))
+        result["variants"]["arrays"] = _load_and_trace(device, arrays, rays)
+        result["upload_modes"] = _upload_modes(device, {"file": terrain, "file_crc": crc,
+                                                        "arrays": arrays})
+        crc.close()
+        arrays.close()
         small = _load_and_trace(device, terrain, rays, compact=True, scratch_budget=8 << 20)
         result["batched_8mib_scratch"] = {"batches": small["stats"]["batches"],
                                           "blas_mtris_per_s": small["blas_mtris_per_s"]}
@@ -182,8 +188,9 @@ def run(out_dir: Path, quick: bool) -> dict:
         "trace_mrays_per_s": main["trace_mrays_per_s"],
         "load_over_raw_build": main["load_over_raw_build"],
         "load_over_raw_build_cold": result["variants"]["default_cold"]["load_over_raw_build"],
-        "load_over_raw_build_before_like":
-            result["variants"]["before_like"]["load_over_raw_build"],
+        "load_over_raw_build_checksums":
+            result["variants"]["checksums"]["load_over_raw_build"],
+        "load_over_raw_build_arrays": result["variants"]["arrays"]["load_over_raw_build"],
         "upload_source": main["upload_source"],
         "load_ms": main["stats"]["times"]["total_s"] * 1e3,
         "raw_build_ms": main["stats"]["times"]["raw_build_s"] * 1e3,
@@ -206,7 +213,7 @@ def _chart(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = ["fast_trace", "fast_build", "compacted", "default"]
-    loads = ["default", "default_cold", "before_like"]
+    loads = ["default", "default_cold", "checksums", "arrays"]
     v = result["variants"]
     panels = [
         ("BLAS build (ms)", names, [v[k]["stats"]["times"]["blas_build_s"] * 1e3

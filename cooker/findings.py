@@ -77,6 +77,7 @@ CODES: dict[str, tuple[Severity, str]] = {
                                    "geometries"),
     SceneCode.FLAGS.value: (_E, "unknown header, geometry or TLAS instance flag bits"),
     SceneCode.METADATA.value: (_E, "the metadata section is not a UTF-8 JSON object"),
+    SceneCode.CHANGED.value: (_E, "the file changed after it was opened (rewritten in place)"),
     "E_HSCENE_AABB": (_E, "a mesh or instance AABB does not contain its vertices"),
 }
 

@@ -1,7 +1,8 @@
 """Acceleration-structure build: a checked scene's BLASes and TLAS, in the phases of a load.
 
-`load` checks the scene, starts its upload (`runtime.upload`) and runs, while the bytes are in
-flight, the phases below, each a function whose docstring states what it needs and promises:
+`load` reads the scene's tables into private memory and checks them there, starts the checked
+upload of its vertices and indices (`runtime.upload`) and runs, while the bytes are in flight,
+the phases below, each a function whose docstring states what it needs and promises:
 
 1. `group_geometries`: one BLAS per group with geometry, its geometries' Vulkan structs;
 2. `plan_builds`, `allocate_blas`, `build_blas`: one batched BLAS build with one scratch
@@ -19,10 +20,12 @@ create, compact copy), never per triangle or instance.
 
 Invariants:
 
-* Before any Vulkan object is created every index, range and cross-reference a GPU would follow
-  is known to be in bounds (a bad index or address crashes the process, not an exception): by
-  the full checks for any scene, or, for a scene whose views are still the ones `runtime.open`
-  checked (`upload.verified_file`), by that check plus the device limits (`check_limits`).
+* What reaches the GPU is what was checked (a bad index or address crashes the process, not
+  an exception): the build reads only the load's private, checked copies of the tables
+  (`upload.Tables`, checked before any Vulkan object is created, with the device limits:
+  `check_limits`), and every vertex and index chunk is checked as it is copied, before the
+  build submission that reads it. Nothing is taken from the scene's mapping on trust: a file
+  rewritten in place after `runtime.open` is refused with a `SceneFormatError`.
 * Each group with geometry_count > 0 gets one BLAS whose geometries are the group's rows of the
   geometry table, in table order, so gl_GeometryIndexEXT + the TLAS custom index (the group's
   first geometry) is the geometry-table row, which is also the geometry info record.
@@ -44,18 +47,18 @@ import numpy as np
 
 from . import format as fmt
 from . import vk
-from .checks import SceneCode, SceneFormatError, check_tables
+from .checks import SceneCode, SceneFormatError
 from .resources import Buffer, GpuScene
 from .scene import Scene
 from .upload import (
     INPUT_USAGE,
     Source,
+    Tables,
     Uploader,
     finish_inputs,
-    read_instances,
+    read_tables,
     start_inputs,
     upload_table,
-    verified_file,
 )
 
 if TYPE_CHECKING:
@@ -84,15 +87,8 @@ class BuildOptions:
     compact_below: float = 0.97
     """Run the COMPACT copies only when compacted / original total storage is below this (a copy
     that frees under 3% is pure cost); values above 1 always copy."""
-    upload: str = "auto"
-    """"auto": read a verified scene's sections from its file; "mapping": copy them from the
-    mapped views (the slower path, kept to measure against and as the fallback)."""
     upload_threads: int = 0
     """Worker threads for the host copies; 0 picks min(8, CPU count)."""
-
-    def __post_init__(self) -> None:
-        if self.upload not in ("auto", "mapping"):
-            raise ValueError(f"upload={self.upload!r}: expected 'auto' or 'mapping'")
 
 
 # --- Vulkan structs as numpy records ----------------------------------------------------------
@@ -242,53 +238,33 @@ class Compaction:
 
 # --- checks -----------------------------------------------------------------------------------
 
-def check_scene(scene: Scene, limits: DeviceInfo) -> tuple[int, int, int, int] | None:
-    """Every range a build or a shader follows, in bounds before any GPU work: the device
-    limits always, the cross-reference checks of `runtime.open` unless the scene's views are
-    still the ones it checked. Returns the verified file identity (None: fully checked)."""
-    ident = verified_file(scene)
-    if ident is None:
-        _check_structure(scene)
-    check_limits(scene, limits)
-    return ident
+def _fail(tables: Tables, reason: str) -> SceneFormatError:
+    return SceneFormatError(tables.path, reason, SceneCode.RANGE)
 
 
-def _fail(scene: Any, reason: str) -> SceneFormatError:
-    return SceneFormatError(getattr(scene, "path", "<scene>"), reason, SceneCode.RANGE)
-
-
-def _check_structure(scene: Scene) -> None:
-    """The cross-reference checks `runtime.open` runs, on the scene's arrays as they are now
-    (a caller may have replaced any of them since the file was opened)."""
-    views = {kind: np.asarray(getattr(scene, name))
-             for kind, name in fmt.SECTION_ATTRIBUTES.items()
-             if kind != fmt.SectionKind.METADATA}
-    check_tables(views, getattr(scene, "path", "<scene>"))
-
-
-def check_limits(scene: Scene, limits: DeviceInfo) -> None:
+def check_limits(tables: Tables, limits: DeviceInfo) -> None:
     """What only the device knows (its geometry, triangle and instance limits), and finite TLAS
-    transforms (the file format does not promise them). Per group and instance, never per
-    triangle: this is all a verified scene costs."""
-    meshes, groups, geoms = scene.meshes, scene.groups, scene.geometries
+    transforms, on the load's checked private tables. Per group and instance, never per
+    triangle."""
+    meshes, groups, geoms = tables.meshes, tables.groups, tables.geometries
     fg = groups["first_geometry"].astype(np.int64)
     gc = groups["geometry_count"].astype(np.int64)
     if np.any(gc > limits.max_geometry_count):
-        raise _fail(scene, f"a group has more than the device's {limits.max_geometry_count} "
+        raise _fail(tables, f"a group has more than the device's {limits.max_geometry_count} "
                     "geometries")
     if len(geoms):
         prim = meshes["index_count"][geoms["mesh_id"].astype(np.int64)].astype(np.int64) // 3
         csum = np.concatenate([[0], np.cumsum(prim)])
         per_group = csum[fg + gc] - csum[fg]
         if np.any(per_group > limits.max_primitive_count):
-            raise _fail(scene, f"a group has more than the device's "
+            raise _fail(tables, f"a group has more than the device's "
                         f"{limits.max_primitive_count} triangles")
-    tlas = scene.tlas_instances
+    tlas = tables.tlas_instances
     if len(tlas) > limits.max_instance_count:
-        raise _fail(scene, f"{len(tlas)} TLAS instances, the device takes "
+        raise _fail(tables, f"{len(tlas)} TLAS instances, the device takes "
                     f"{limits.max_instance_count}")
     if len(tlas) and not np.all(np.isfinite(tlas["transform"])):
-        raise _fail(scene, "a TLAS instance transform is not finite")
+        raise _fail(tables, "a TLAS instance transform is not finite")
 
 
 # --- the load ---------------------------------------------------------------------------------
@@ -298,13 +274,14 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
     size go into the returned scene's `stats`."""
     t_start = time.perf_counter()
     counters0 = dict(device.counters)
-    ident = check_scene(scene, device.info)
-    times = {"validate_s": time.perf_counter() - t_start}
     owned = Owned()
     uploader = Uploader(options.upload_threads)
-    source = Source(scene, ident, options.upload)
+    source = Source(scene)
     try:
-        facts = _run_phases(device, scene, options, owned, uploader, source, times)
+        tables = read_tables(source, uploader)
+        check_limits(tables, device.info)
+        times = {"validate_s": time.perf_counter() - t_start}
+        facts = _run_phases(device, tables, options, owned, uploader, source, times)
     except BaseException:
         uploader.close()
         owned.release(device)
@@ -314,28 +291,27 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
         source.close()
     times["total_s"] = time.perf_counter() - t_start
     times["raw_build_s"] = times["blas_build_s"] + times["tlas_build_s"]
-    facts.update(validated="limits" if ident is not None else "full",
-                 upload_source=source.kind, upload_threads=uploader.threads,
-                 upload_read_fallbacks=uploader.fallbacks)
-    stats = _stats(device, scene, options, facts, counters0, times)
+    facts.update(checksums=source.checksums, upload_source=source.kind,
+                 upload_threads=uploader.threads, upload_bounced_steps=uploader.bounced)
+    stats = _stats(device, tables, options, facts, counters0, times)
     return GpuScene(device=device, tlas=owned.tlas, tlas_address=facts["tlas_address"],
                     blas=owned.blas, buffers=owned.buffers,
-                    geometry_count=len(scene.geometries),
-                    instance_count=len(scene.tlas_instances),
+                    geometry_count=len(tables.geometries),
+                    instance_count=len(tables.tlas_instances),
                     max_sbt_offset=facts["max_sbt_offset"], stats=stats)
 
 
-def _run_phases(device: Device, scene: Scene, options: BuildOptions, owned: Owned,
+def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Owned,
                 uploader: Uploader, source: Source, times: dict[str, float]) -> dict[str, Any]:
-    """The phases in order, the upload overlapping phases 1 and 2's host setup."""
+    """The phases in order, the checked upload overlapping phases 1 and 2's host setup."""
     buffers = owned.buffers
+    instances = tables.tlas_instances
     t = time.perf_counter()
-    staged, upload_bytes = start_inputs(device, scene, source, uploader, buffers)
-    instances = read_instances(scene, source, uploader)
+    staged, upload_bytes = start_inputs(device, tables, source, uploader, buffers)
     times["upload_issue_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    inputs = group_geometries(scene, buffers["vertices"].address, buffers["indices"].address,
+    inputs = group_geometries(tables, buffers["vertices"].address, buffers["indices"].address,
                               options)
     plan = plan_builds(device, inputs, len(instances), options)
     storage = allocate_blas(device, inputs, plan, options, owned)
@@ -343,7 +319,7 @@ def _run_phases(device: Device, scene: Scene, options: BuildOptions, owned: Owne
 
     t = time.perf_counter()
     times["upload_copy_s"], times["upload_wait_s"], times["upload_staging_s"] = \
-        finish_inputs(device, uploader, staged, buffers)
+        finish_inputs(device, uploader, source, staged, buffers)
     times["upload_s"] = times["upload_issue_s"] + time.perf_counter() - t
 
     t = time.perf_counter()
@@ -356,17 +332,16 @@ def _run_phases(device: Device, scene: Scene, options: BuildOptions, owned: Owne
     times["compaction_copy_s"] = compaction.copy_s
     times["compaction_alloc_s"] = device.counters["alloc_s"] - alloc0
     times["compaction_s"] = time.perf_counter() - t
-    blas_address = np.zeros(len(scene.groups), np.uint64)
+    blas_address = np.zeros(len(tables.groups), np.uint64)
     blas_address[inputs.groups] = _as_addresses(device, owned.blas)
 
     t = time.perf_counter()
-    buffers["geometry_info"] = write_geometry_info(device, scene, inputs)
+    buffers["geometry_info"] = write_geometry_info(device, tables, inputs)
     times["geometry_info_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    times["instances_read_s"] = uploader.wait("instances")
-    buffers["instances"], max_sbt = write_tlas_instances(device, scene, instances, blas_address,
-                                                         uploader)
+    buffers["instances"], max_sbt = write_tlas_instances(device, tables, instances,
+                                                         blas_address, uploader)
     times["instances_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -378,17 +353,17 @@ def _run_phases(device: Device, scene: Scene, options: BuildOptions, owned: Owne
             "max_sbt_offset": max_sbt, "instance_bytes": int(instances.nbytes)}
 
 
-def group_geometries(scene: Scene, vertex_address: int, index_address: int,
+def group_geometries(tables: Tables, vertex_address: int, index_address: int,
                      options: BuildOptions) -> BlasInputs:
     """Phase 1 (group): the build structs of one BLAS per group with geometry_count > 0.
 
-    Needs: a checked scene and the (final) addresses of its vertex and index buffers; no
+    Needs: the load's checked tables and the (final) addresses of its vertex and index buffers; no
     contents. Promises: BLAS b's geometries are rows first_geometry[b] .. + geometry_count of
     the geometry table, in table order; each geometry reads its mesh's vertices (stride 56,
     R32G32B32 positions, maxVertex = vertex count - 1) and u32 indices at addresses offset to
     the mesh's first vertex and index, with firstVertex 0 and the geometry's flags.
     """
-    geoms, meshes, groups = scene.geometries, scene.meshes, scene.groups
+    geoms, meshes, groups = tables.geometries, tables.meshes, tables.groups
     ngeom = len(geoms)
     gmesh = meshes[geoms["mesh_id"].astype(np.int64)]
     prim = (gmesh["index_count"] // 3).astype(np.uint32)
@@ -620,34 +595,33 @@ def compact_blas(device: Device, plan: BuildPlan, storage: BlasStorage, options:
     return result
 
 
-def write_geometry_info(device: Device, scene: Scene, inputs: BlasInputs) -> Buffer:
+def write_geometry_info(device: Device, tables: Tables, inputs: BlasInputs) -> Buffer:
     """Phase 3: the `fmt.GEOMETRY_INFO_DTYPE` record of every geometry-table row, in table order
     (row = TLAS custom index + gl_GeometryIndexEXT), with the same vertex and index addresses
     the BLAS build read, in a storage buffer the closest-hit shader reads by address."""
-    ginfo = np.zeros(len(scene.geometries), fmt.GEOMETRY_INFO_DTYPE)
+    ginfo = np.zeros(len(tables.geometries), fmt.GEOMETRY_INFO_DTYPE)
     ginfo["vertex_address"] = inputs.vertex_address
     ginfo["index_address"] = inputs.index_address
-    ginfo["material"] = scene.geometries["material_id"]
+    ginfo["material"] = tables.geometries["material_id"]
     return upload_table(device, ginfo, vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT
                         | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT)
 
 
-def write_tlas_instances(device: Device, scene: Scene, instances: np.ndarray,
+def write_tlas_instances(device: Device, tables: Tables, instances: np.ndarray,
                          blas_address: np.ndarray, uploader: Uploader) -> tuple[Buffer, int]:
     """Phase 4: the TLAS instance table on the device, each group id replaced by its BLAS's
     address (the field `fmt.TLAS_INSTANCE_DTYPE` keeps where Vulkan reads it).
 
-    Needs: `instances`, the host copy of the file's table (read: its "instances" upload group
-    has been waited for), and the device address of each group's BLAS. Returns the buffer and
-    the largest SBT record offset an instance selects (the trace pipeline sizes its hit region
-    from it).
+    Needs: `instances`, the load's checked private copy of the table, and the device address
+    of each group's BLAS. Returns the buffer and the largest SBT record offset an instance
+    selects (the trace pipeline sizes its hit region from it).
     """
     n = len(instances)
     words = instances.view(np.uint64).reshape(n, fmt.TLAS_INSTANCE_DTYPE.itemsize // 8)
     col = fmt.TLAS_INSTANCE_DTYPE.fields["group_id"][1] // 8
     gid = instances["group_id"].astype(np.int64)
-    if n and gid.max() >= len(blas_address):  # the bytes read must be the bytes checked
-        raise _fail(scene, "a TLAS instance names a group that does not exist")
+    if n and gid.max() >= len(blas_address):  # checked in `read_tables`; kept as a guard
+        raise _fail(tables, "a TLAS instance names a group that does not exist")
     words[:, col] = blas_address[gid]
     buf = upload_table(device, instances, INPUT_USAGE, uploader)
     # The SBT offset field alone: `fmt.unpack_tlas_words` splits all four fields, which cost
@@ -707,7 +681,7 @@ def plan_batches(scratch_sizes: np.ndarray, budget: int) -> list[tuple[int, int]
 
 # --- helpers ----------------------------------------------------------------------------------
 
-def _stats(device: Device, scene: Scene, options: BuildOptions, facts: dict[str, Any],
+def _stats(device: Device, tables: Tables, options: BuildOptions, facts: dict[str, Any],
            counters0: dict[str, float], times: dict[str, float]) -> dict[str, Any]:
     inputs: BlasInputs = facts["inputs"]
     plan: BuildPlan = facts["plan"]
@@ -717,25 +691,25 @@ def _stats(device: Device, scene: Scene, options: BuildOptions, facts: dict[str,
     return {
         "device": device.info.name,
         "triangles": inputs.triangles,
-        "geometries": len(scene.geometries),
+        "geometries": len(tables.geometries),
         "blas_count": inputs.count,
-        "instances": len(scene.tlas_instances),
+        "instances": len(tables.tlas_instances),
         "batches": len(plan.batches),
         "build_flags": "fast_build" if options.fast_build else "fast_trace",
         "compacted": bool(options.compact and inputs.count and not compaction.skipped),
         "compaction_skipped": compaction.skipped,
-        "validated": facts["validated"],
+        "checksums": facts["checksums"],
         "upload_source": facts["upload_source"],
         "upload_threads": facts["upload_threads"],
-        "upload_read_fallbacks": facts["upload_read_fallbacks"],
+        "upload_bounced_steps": facts["upload_bounced_steps"],
         "upload_gib_per_s": facts["upload_bytes"] / copy_s / 2**30 if copy_s > 0 else None,
         "staged_upload": facts["staged"],
         "alloc_s": c1["alloc_s"] - counters0["alloc_s"],
         "allocs": int(c1["allocs"] - counters0["allocs"]),
         "free_s": c1["free_s"] - counters0["free_s"],
-        "vertex_bytes": int(scene.vertices.nbytes),
-        "index_bytes": int(scene.indices.nbytes),
-        "geometry_info_bytes": len(scene.geometries) * fmt.GEOMETRY_INFO_DTYPE.itemsize,
+        "vertex_bytes": tables.vertex_count * fmt.VERTEX_DTYPE.itemsize,
+        "index_bytes": tables.index_count * fmt.INDEX_DTYPE.itemsize,
+        "geometry_info_bytes": len(tables.geometries) * fmt.GEOMETRY_INFO_DTYPE.itemsize,
         "instance_bytes": facts["instance_bytes"],
         "blas_bytes_uncompacted": int(plan.storage_offsets[-1]),
         "blas_bytes": compaction.bytes,

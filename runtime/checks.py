@@ -54,6 +54,7 @@ class SceneCode(str, enum.Enum):
     CUSTOM_INDEX = "E_HSCENE_CUSTOM_INDEX"
     FLAGS = "E_HSCENE_FLAGS"
     METADATA = "E_HSCENE_METADATA"
+    CHANGED = "E_HSCENE_CHANGED"
 
 
 class SceneFormatError(ValueError):

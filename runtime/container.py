@@ -138,8 +138,12 @@ def unpack(path: str | os.PathLike[str], buf: mmap.mmap | bytes, verify_checksum
 
     if size < fmt.HEADER_DTYPE.itemsize:
         raise fail(f"file is {size} bytes, shorter than the header")
-    header = np.frombuffer(buf, dtype=fmt.HEADER_DTYPE, count=1)[0]
-    if bytes(buf[:len(fmt.MAGIC)]) != fmt.MAGIC:
+    # One private copy of the header and section table: every check below and the returned
+    # header and table read it, so a file rewritten in place while it is read (a shared mapping
+    # shows the new bytes) cannot make the table a loader trusts differ from the one checked.
+    table = bytes(buf[:min(size, TABLE_END)])
+    header = np.frombuffer(table, dtype=fmt.HEADER_DTYPE, count=1)[0]
+    if table[:len(fmt.MAGIC)] != fmt.MAGIC:
         raise fail("not a .hscene file (bad magic)", SceneCode.MAGIC)
     if int(header["version"]) != fmt.FORMAT_VERSION:
         raise fail(f"format version {int(header['version'])}, this runtime reads "
@@ -151,11 +155,11 @@ def unpack(path: str | os.PathLike[str], buf: mmap.mmap | bytes, verify_checksum
     table_end = fmt.HEADER_DTYPE.itemsize + n * fmt.SECTION_DTYPE.itemsize
     if n != len(fmt.SECTION_DTYPES) or table_end > size:
         raise fail(f"section count {n}, expected {len(fmt.SECTION_DTYPES)}")
-    raw_header = bytearray(buf[:table_end])
+    raw_header = bytearray(table[:table_end])
     raw_header[_CRC_AT:_CRC_AT + 4] = bytes(4)  # header_crc itself is not covered
     if zlib.crc32(raw_header) != int(header["header_crc"]):
         raise fail("header or section table checksum mismatch", SceneCode.CHECKSUM)
-    sections = np.frombuffer(buf, dtype=fmt.SECTION_DTYPE, count=n,
+    sections = np.frombuffer(table, dtype=fmt.SECTION_DTYPE, count=n,
                              offset=fmt.HEADER_DTYPE.itemsize)
     views = _section_views(buf, sections, table_end, verify_checksums, fail)
     return header, sections, views

@@ -342,7 +342,8 @@ class Device:
         buf = Buffer(handle=handle, memory=mem[0], size=size,
                      address=vk.buffer_device_address(self.device, handle) if device_address
                      else 0, host_visible=host_visible,
-                     device_local=bool(props & vk.VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT))
+                     device_local=bool(props & vk.VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT),
+                     host_cached=bool(props & vk.VK_MEMORY_PROPERTY_HOST_CACHED_BIT))
         if host_visible and host != "none":
             ptr = vk.ffi.new("void **")
             vk.check(vk.lib.vkMapMemory(self.device, buf.memory, 0, size, 0, ptr), "vkMapMemory")
@@ -452,8 +453,8 @@ class Device:
 
         Options (see `runtime.accel.BuildOptions`): ``fast_build`` (PREFER_FAST_BUILD instead of
         PREFER_FAST_TRACE), ``compact`` (default True), ``scratch_budget`` (bytes, default
-        256 MiB), ``upload`` ("auto": file reads for a scene from `runtime.open`; "mapping":
-        copy from its views), ``upload_threads`` (0: a few per core).
+        256 MiB), ``upload_threads`` (0: a few per core). Whatever the scene, every table,
+        index and vertex it uploads is checked as it is copied (`runtime.upload`).
         """
         if self._closed:
             raise DeviceError("device is closed")

@@ -35,6 +35,9 @@ class Buffer:
     address: int
     host_visible: bool
     device_local: bool
+    host_cached: bool = False
+    """Host reads of the mapped bytes are fast (not write-combined): a loader may check what
+    it wrote there in place instead of in a bounce buffer."""
     mapped: Any = None  # cffi buffer of `size` bytes while mapped
     pointer: Any = None  # char* to the mapped bytes
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,7 @@ from .container import unpack
 from .culling import cull, extract_frustum
 from .files import open_regular
 
-__all__ = ["Scene", "SceneFormatError", "VertexAttribute", "VertexBinding",
+__all__ = ["FileIdentity", "Scene", "SceneFormatError", "VertexAttribute", "VertexBinding",
            "attribute_descriptions", "binding_description", "open"]
 
 
@@ -56,8 +57,32 @@ def attribute_descriptions() -> list[VertexAttribute]:
             for loc, f, off in fmt.vertex_attribute_formats()]
 
 
+@dataclass(frozen=True)
+class FileIdentity:
+    """What `fstat` says of an opened file: an in-place write, a truncation or a `touch` moves
+    `mtime_ns` or `ctime_ns` (user code cannot set ctime back), to the file system's timestamp
+    granularity."""
+
+    dev: int
+    ino: int
+    size: int
+    mtime_ns: int
+    ctime_ns: int
+
+    @classmethod
+    def of(cls, st: os.stat_result) -> FileIdentity:
+        return cls(st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
 class Scene:
-    """A mapped scene file. Section attributes are read-only numpy views into the mapping."""
+    """A mapped scene file. Section attributes are read-only numpy views into the mapping.
+
+    A scene from `open` also keeps a descriptor of the file it checked (the same inode even if
+    another file is renamed over the name later) and private copies of the header and section
+    table. The mapping is shared, so it shows whatever a later in-place write puts there: a GPU
+    loader reads the bytes it uploads through `fileno` and `file_section`, and checks them as
+    they are copied.
+    """
 
     vertices: np.ndarray
     indices: np.ndarray
@@ -75,13 +100,58 @@ class Scene:
         self._buffer = buffer
         self.header = header
         self.sections = sections
-        self.verified: tuple[int, int, int, int] | None = None
-        """(st_dev, st_ino, st_size, st_mtime_ns) of the file whose mapped views `runtime.open`
-        checked, so a loader may skip re-checking them and read the bytes from that file; None
-        for a Scene built any other way."""
+        self.identity: FileIdentity | None = None
+        """The file `open` checked, as it was then; None for a Scene built any other way."""
+        self.checksums_verified = False
+        """Whether `open` verified every section's CRC (a loader then verifies what it copies)."""
+        self._fd: int | None = None
+        self._fd_finalizer: Any = None
+        self._checked = {kind: views[kind] for kind in TABLE_KINDS}
         for kind in TABLE_KINDS:
             setattr(self, fmt.SECTION_ATTRIBUTES[kind], views[kind])
         self.metadata = decode_metadata(views[fmt.SectionKind.METADATA], path)
+
+    def _attach_file(self, fd: int, identity: FileIdentity, checksums_verified: bool) -> None:
+        self._fd = fd
+        self._fd_finalizer = weakref.finalize(self, os.close, fd)
+        self.identity = identity
+        self.checksums_verified = checksums_verified
+
+    def fileno(self) -> int | None:
+        """The descriptor of the file `open` checked (None: not from `open`, or closed)."""
+        return self._fd
+
+    def file_section(self, kind: fmt.SectionKind) -> tuple[int, int, int | None] | None:
+        """(offset, byte size, CRC-32 or None) of section `kind` in the opened file, from the
+        private section table, if the scene's attribute for it is still the view `open`
+        checked (a caller may replace it: a test plants a bad array that way); else None. The
+        CRC is given only where `open` verified it."""
+        if self._fd is None or getattr(self, fmt.SECTION_ATTRIBUTES[kind], None) \
+                is not self._checked.get(kind):
+            return None
+        row = self.sections[self.sections["kind"] == int(kind)][0]
+        return (int(row["offset"]), int(row["byte_size"]),
+                int(row["crc"]) if self.checksums_verified else None)
+
+    def changed_since_open(self) -> str | None:
+        """Why the opened file is no longer as `open` found it (size or timestamps moved), or
+        None. A file renamed over its name does not count: the descriptor keeps the old inode,
+        whose bytes are the ones checked."""
+        if self._fd is None or self.identity is None:
+            return None
+        try:
+            st = os.fstat(self._fd)
+        except OSError as exc:
+            return f"cannot stat the opened file: {exc.strerror or exc}"
+        was, now = self.identity, FileIdentity.of(st)
+        # Renaming another file over the name unlinks this inode, which moves its ctime; its
+        # bytes are still the checked ones, so an unlinked file is judged by size and mtime.
+        fields = ("size", "mtime_ns", "ctime_ns") if st.st_nlink else ("size", "mtime_ns")
+        moved = [f"{name} {getattr(was, name)} -> {getattr(now, name)}" for name in fields
+                 if getattr(was, name) != getattr(now, name)]
+        if not moved:
+            return None
+        return "the file changed after runtime.open (" + ", ".join(moved) + ")"
 
     @property
     def version(self) -> int:
@@ -123,6 +193,10 @@ class Scene:
         """Release the mapping. Views handed out earlier must not be used afterwards."""
         for kind in TABLE_KINDS:
             setattr(self, fmt.SECTION_ATTRIBUTES[kind], None)
+        self._checked = {}
+        if self._fd_finalizer is not None:
+            self._fd_finalizer()  # closes the descriptor, once
+            self._fd = self._fd_finalizer = None
         buf, self._buffer = self._buffer, None
         if isinstance(buf, mmap.mmap):
             try:
@@ -151,11 +225,16 @@ def open(path: str | os.PathLike[str], *, verify_checksums: bool = True) -> Scen
             # An empty file cannot be mapped; `unpack` refuses it as shorter than the header.
             buf: mmap.mmap | bytes = (mmap.mmap(fd, 0, access=mmap.ACCESS_READ)
                                       if st.st_size else b"")
+            kept = os.dup(fd)  # the checked inode, for a loader's own reads
     except (OSError, ValueError) as exc:  # ValueError: mmap of a file emptied since fstat
         raise SceneFormatError(path, f"cannot read: {getattr(exc, 'strerror', None) or exc}",
                                SceneCode.IO) from None
-    header, sections, views = unpack(path, buf, verify_checksums)
-    check_tables(views, path)
-    scene = Scene(path, buf, header, sections, views)
-    scene.verified = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    try:
+        header, sections, views = unpack(path, buf, verify_checksums)
+        check_tables(views, path)
+        scene = Scene(path, buf, header, sections, views)
+    except BaseException:
+        os.close(kept)
+        raise
+    scene._attach_file(kept, FileIdentity.of(st), verify_checksums)
     return scene

@@ -1,18 +1,34 @@
-"""Upload: a scene's section bytes into device buffers, on worker threads, from the checked file.
+"""Upload: a scene's section bytes into private tables and device buffers, checked as copied.
 
-Why it looks like this: one thread copying 170 MB out of the file mapping ran at 2.8-3.2 GiB/s on
-an H100 machine (50 ms against a 5 ms BLAS build). The copies run on worker threads that release
-the GIL (8 threads: ~10 GiB/s there) while the main thread does the BLAS setup, which needs only
-buffer addresses, not their contents. A scene from `runtime.open` is read with `os.preadv` from
-its file straight into the mapped buffer memory (no page faults, nothing mapped into the process);
-per thread that measured the same as copying from the mapping (2.5 vs 2.8 GiB/s there), so the
-threads, not the syscall, are the win.
+Why the checks run on the copy: a scene from `runtime.open` is a shared, read-only mapping. A
+non-renaming writer (`cp other.hscene scene.hscene`, an editor saving in place) changes the bytes
+it shows after `runtime.open` checked them, so a loader that trusted that check and copied out
+of the mapping (or out of the file) could hand an out-of-range index to a BLAS build: a crash,
+not an exception. So nothing is trusted: every byte a build or a shader follows is checked as
+it is copied, in memory that only this process writes.
+
+* The tables a build or a shader follows (meshes, groups, geometries, TLAS instances,
+  materials) are read into private arrays and checked there with `runtime.checks.check_tables`
+  (``elements=False``); the build uses only those copies.
+* Vertices and indices are checked chunk by chunk (`check_vertex_span`, `check_index_span`)
+  on the worker threads, after the chunk is read and before the build can see it: in place
+  where the destination is host-cached memory (lavapipe), else in a per-thread bounce buffer
+  that stays in cache, then copied on (reading back write-combined device memory crawls).
+* Where `runtime.open` verified the section CRCs, each copied section's CRC-32 (per chunk,
+  combined) must equal the one in the private copy of the section table it checked.
+* The descriptor `runtime.open` kept is the inode it checked: a file renamed over the name
+  later changes nothing; an in-place change of its size or timestamps after the open is
+  `E_HSCENE_CHANGED` (after the content checks, which name what is wrong when they can), and a
+  file that became shorter than its section table says is `E_HSCENE_CHANGED` too.
+* A section whose Scene attribute a caller replaced (or a scene built without `runtime.open`)
+  is copied from the array, with the same checks and no CRC.
+
+Why threads: one thread copying 170 MB out of a file ran at 2.8-3.2 GiB/s on an H100 machine
+(50 ms against a 5 ms BLAS build). `os.preadv`, numpy's copies and reductions and `zlib.crc32`
+release the GIL, so the workers overlap each other and the main thread's BLAS setup.
 
 Invariants:
 
-* Bytes are read from a scene's file only when the open file is the one `runtime.open` checked
-  (same device, inode, size and mtime) and every view a load reads is still a view of the mapping
-  it checked (`verified_file`); otherwise they are copied from the scene's views.
 * When `Uploader.wait` returns or raises, no task of that group is running; after
   `Uploader.close` no task at all is: a buffer a worker writes is freed only after one of them.
 * A buffer the host fills is host-visible device-local memory where the device has it; else the
@@ -21,200 +37,454 @@ Invariants:
 
 from __future__ import annotations
 
-import mmap
+import errno
 import os
+import threading
 import time
+import zlib
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import wait as wait_all
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import format as fmt
 from . import vk
+from .checks import (
+    SceneCode,
+    SceneFormatError,
+    check_index_span,
+    check_tables,
+    check_vertex_span,
+)
 from .resources import Buffer
 
 if TYPE_CHECKING:
     from .device import Device
 
 UPLOAD_CHUNK = 8 << 20
-"""Bytes per worker task: large enough that a syscall costs nothing, small enough that every
-worker gets several tasks of a 100 MiB section."""
+"""Bytes per worker task: large enough that a task's overhead costs nothing, small enough that
+every worker gets several tasks of a 100 MiB section."""
+STEP = 1 << 20
+"""Bytes read, checked and CRC'd at a time inside a task: they stay in cache between the read,
+the checks and the copy on."""
 
 INPUT_USAGE = (vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT
                | vk.VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_BUILD_INPUT_READ_ONLY_BIT_KHR
                | vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT)
 """Usage of every buffer a build reads (vertices, indices, TLAS instances)."""
 
-LOAD_SECTIONS = (fmt.SectionKind.VERTICES, fmt.SectionKind.INDICES, fmt.SectionKind.MESHES,
-                 fmt.SectionKind.GROUPS, fmt.SectionKind.GEOMETRIES,
-                 fmt.SectionKind.TLAS_INSTANCES, fmt.SectionKind.MATERIALS)
-"""The sections a load reads (and so the views `verified_file` must find unchanged)."""
+K = fmt.SectionKind
+TABLE_SECTIONS = (K.MESHES, K.GROUPS, K.GEOMETRIES, K.TLAS_INSTANCES, K.MATERIALS)
+"""The small tables a build or a shader follows: read into private arrays, checked there."""
+
+Check = Callable[[np.ndarray, int], None]
+"""A chunk check: (the chunk's bytes as uint8, its byte offset in the section)."""
 
 
-def verified_file(scene: Any) -> tuple[int, int, int, int] | None:
-    """The file identity `runtime.open` recorded, if every view a load reads is still the
-    read-only view of the mapping it checked; else None (the scene gets the full checks).
+@dataclass
+class Tables:
+    """Private, checked copies of the tables a load follows, and the counts of the rest."""
 
-    Why the pointer test: a caller may replace a Scene's arrays (a test plants a bad index that
-    way); views of a read-only mapping cannot be written in place, so same address, dtype and
-    length means same checked bytes.
-    """
-    ident = getattr(scene, "verified", None)
-    sections = getattr(scene, "sections", None)
-    if ident is None or not isinstance(sections, np.ndarray) or sections.flags.writeable \
-            or sections.dtype != fmt.SECTION_DTYPE:
-        return None
-    base = sections.ctypes.data - fmt.HEADER_DTYPE.itemsize
-    for row in sections:  # one row per section kind, not per element
-        kind = int(row["kind"])
-        if kind not in LOAD_SECTIONS:
-            continue
-        a = getattr(scene, fmt.SECTION_ATTRIBUTES[fmt.SectionKind(kind)], None)
-        count, offset = int(row["count"]), int(row["offset"])
-        if (not isinstance(a, np.ndarray) or a.flags.writeable or a.ndim != 1
-                or not a.flags.c_contiguous or a.dtype != fmt.SECTION_DTYPES[kind]
-                or len(a) != count or (count and a.ctypes.data != base + offset)):
-            return None
-    return tuple(ident)  # type: ignore[return-value]
+    path: str
+    meshes: np.ndarray
+    groups: np.ndarray
+    geometries: np.ndarray
+    tlas_instances: np.ndarray
+    materials: np.ndarray
+    vertex_count: int
+    index_count: int
 
 
-class Uploader:
-    """Host copies on worker threads, in named groups so a phase waits only for its own inputs.
-
-    `os.preadv` and numpy's byte copies release the GIL, so the copies overlap each other and the
-    main thread's BLAS setup.
-    """
-
-    def __init__(self, threads: int) -> None:
-        threads = threads or max(1, min(8, os.cpu_count() or 1))
-        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="himalaya-upload")
-        self._tasks: dict[str, list[Future]] = {}
-        self.threads = threads
-        self.fallbacks = 0
-        """Read tasks that copied from the mapping because the file read failed."""
-
-    def read(self, group: str, fd: int, offset: int, dst: np.ndarray,
-             fallback: np.ndarray) -> None:
-        """File bytes [offset, offset + len(dst)) into the uint8 array `dst` (`fallback`: the
-        same bytes, checked, in the mapping)."""
-        for a in range(0, len(dst), UPLOAD_CHUNK):
-            b = min(a + UPLOAD_CHUNK, len(dst))
-            self._tasks.setdefault(group, []).append(
-                self._pool.submit(_pread_exact, fd, offset + a, dst[a:b], fallback[a:b]))
-
-    def copy(self, group: str, src: np.ndarray, dst: np.ndarray) -> None:
-        """The uint8 array `src` into `dst`, of the same length."""
-        for a in range(0, len(dst), UPLOAD_CHUNK):
-            b = min(a + UPLOAD_CHUNK, len(dst))
-            self._tasks.setdefault(group, []).append(
-                self._pool.submit(_copy_span, src[a:b], dst[a:b]))
-
-    def wait(self, group: str) -> float:
-        """Block until every task of `group` has ended, then re-raise the first error; returns
-        the seconds from its first task's start to its last one's end: the copy's own span."""
-        tasks = self._tasks.pop(group, [])
-        try:
-            spans = [f.result() for f in tasks]
-        except BaseException:
-            wait_all(tasks)  # the others may still be writing: let them end first
-            raise
-        self.fallbacks += sum(fell for _, _, fell in spans)
-        return max(e for _, e, _ in spans) - min(s for s, _, _ in spans) if spans else 0.0
-
-    def close(self) -> None:
-        """Cancel what has not started, wait for what has: nothing writes into freed memory."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
+# --- the source of a scene's bytes ------------------------------------------------------------
 
 class Source:
-    """Where a load takes a scene's section bytes from: "file" (preadv from the file
-    `runtime.open` checked), "mapping" (copy from the checked views, with madvise hints) or
-    "arrays" (copy from a scene that did not come from `runtime.open`)."""
+    """Where a load takes each section's bytes from: the file `runtime.open` checked (through a
+    duplicate of the descriptor it kept) for each section whose Scene attribute is still the
+    view it checked, else the scene's array."""
 
-    def __init__(self, scene: Any, ident: tuple[int, int, int, int] | None, mode: str) -> None:
+    def __init__(self, scene: Any) -> None:
         self.scene = scene
-        self.fd: int | None = None
-        if ident is not None and mode == "auto":
-            self.fd = _open_same_file(scene.path, ident)
-        self.kind = "file" if self.fd is not None else "mapping" if ident is not None \
-            else "arrays"
+        self.path = str(getattr(scene, "path", "<scene>"))
+        fileno = getattr(scene, "fileno", None)
+        fd = fileno() if callable(fileno) else None
+        self.fd: int | None = os.dup(fd) if fd is not None else None
+        self.from_file: set[fmt.SectionKind] = set()
+        self.from_arrays: set[fmt.SectionKind] = set()
+        self.expected_crc: dict[fmt.SectionKind, int] = {}
+        identity = getattr(scene, "identity", None)
+        if self.fd is not None and identity is not None \
+                and os.fstat(self.fd).st_size != identity.size:
+            # A size that moved is proof of a rewrite: no read of the old layout is worth it.
+            self.close()
+            raise SceneFormatError(self.path, scene.changed_since_open()
+                                   or "the file changed size after runtime.open",
+                                   SceneCode.CHANGED)
 
-    def fill(self, uploader: Uploader, group: str, kind: fmt.SectionKind, view: np.ndarray,
-             dst: np.ndarray) -> None:
-        """Queue the copy of section `kind` (whose checked view is `view`) into `dst`."""
-        if self.fd is not None:
-            offset, nbytes = _section_range(self.scene, kind)
+    @property
+    def kind(self) -> str:
+        """"file", "arrays" or "mixed": where the sections read so far came from."""
+        if self.from_file and self.from_arrays:
+            return "mixed"
+        return "file" if self.from_file else "arrays"
+
+    @property
+    def checksums(self) -> str:
+        """"verified" where every section read came from the file with a CRC to match."""
+        return "verified" if self.from_file and not self.from_arrays and set(
+            self.expected_crc) >= self.from_file else "not verified"
+
+    def count(self, kind: fmt.SectionKind) -> int:
+        """Elements of section `kind` as the load will read them."""
+        entry = self._file_entry(kind)
+        if entry is not None:
+            return entry[1] // fmt.SECTION_DTYPES[kind].itemsize
+        return len(getattr(self.scene, fmt.SECTION_ATTRIBUTES[kind]))
+
+    def queue(self, uploader: Uploader, group: str, kind: fmt.SectionKind, dst: np.ndarray,
+              check: Check | None, direct: bool) -> None:
+        """Queue the copy of section `kind` into the uint8 array `dst` (its exact size), each
+        chunk checked by `check` where the bytes land (`direct`: `dst` is host-cached memory,
+        else in a bounce buffer first) before it is copied on."""
+        entry = self._file_entry(kind)
+        itemsize = fmt.SECTION_DTYPES[kind].itemsize
+        if entry is not None:
+            offset, nbytes, crc = entry
             if nbytes != len(dst):
                 raise RuntimeError(f"section {kind.name}: {nbytes} bytes for a {len(dst)}-byte "
                                    "buffer")
-            uploader.read(group, self.fd, offset, dst, view.view(np.uint8))
-            return
-        src = np.ascontiguousarray(view, dtype=fmt.SECTION_DTYPES[kind]).reshape(-1)
-        if self.kind == "mapping":
-            _advise(self.scene, *_section_range(self.scene, kind))
-        uploader.copy(group, src.view(np.uint8), dst)
+            self.from_file.add(kind)
+            if crc is not None:
+                self.expected_crc[kind] = crc
+            read = _file_reader(self.fd, offset, self.path)  # type: ignore[arg-type]
+        else:
+            view = getattr(self.scene, fmt.SECTION_ATTRIBUTES[kind])
+            src = np.ascontiguousarray(view, dtype=fmt.SECTION_DTYPES[kind]).reshape(-1)
+            if src.nbytes != len(dst):
+                raise RuntimeError(f"section {kind.name}: {src.nbytes} bytes for a "
+                                   f"{len(dst)}-byte buffer")
+            self.from_arrays.add(kind)
+            read = _array_reader(src.view(np.uint8))
+        uploader.transfer(group, kind, read, dst, check, direct, itemsize,
+                          crc=kind in self.expected_crc and entry is not None)
+
+    def verify(self, kind: fmt.SectionKind, crc: int | None) -> None:
+        """Refuse section `kind` if its copy's CRC-32 is not the one `runtime.open` verified."""
+        want = self.expected_crc.get(kind)
+        if want is not None and (crc or 0) != want:  # None: an empty section, CRC 0
+            raise SceneFormatError(self.path, f"section {kind.name}: checksum mismatch in the "
+                                   "bytes read for upload (the file changed after "
+                                   "runtime.open)", SceneCode.CHECKSUM)
+
+    def check_unchanged(self) -> None:
+        """Refuse a file whose size or timestamps moved since `runtime.open` (where any section
+        was read from it): the bytes read may be a mix of two versions."""
+        changed = getattr(self.scene, "changed_since_open", None)
+        reason = changed() if self.from_file and callable(changed) else None
+        if reason:
+            raise SceneFormatError(self.path, reason, SceneCode.CHANGED)
 
     def close(self) -> None:
         if self.fd is not None:
             os.close(self.fd)
             self.fd = None
 
+    def _file_entry(self, kind: fmt.SectionKind) -> tuple[int, int, int | None] | None:
+        if self.fd is None:
+            return None
+        file_section = getattr(self.scene, "file_section", None)
+        return file_section(kind) if callable(file_section) else None
 
-def start_inputs(device: Device, scene: Any, source: Source, uploader: Uploader,
+
+def read_tables(source: Source, uploader: Uploader) -> Tables:
+    """The tables a build or a shader follows, read into private arrays (the TLAS instances,
+    which may be tens of MiB, on the workers) and checked there: `check_tables` with
+    ``elements=False`` (vertices and indices are checked as they are copied), then the CRCs.
+
+    The instance table (culling's, never a GPU's) is not read: `runtime.open` checked it.
+    """
+    arrays: dict[fmt.SectionKind, np.ndarray] = {}
+    for kind in TABLE_SECTIONS:
+        arr = np.empty(source.count(kind), fmt.SECTION_DTYPES[kind])
+        source.queue(uploader, "tables", kind, arr.view(np.uint8), None, True)
+        arrays[kind] = arr
+    crcs = uploader.wait("tables").crcs
+    nv, ni = source.count(K.VERTICES), source.count(K.INDICES)
+    views = dict(arrays)
+    # Counts only: with elements=False check_tables reads no vertex, index or instance value.
+    views[K.VERTICES] = np.broadcast_to(np.zeros((), fmt.VERTEX_DTYPE), (nv,))
+    views[K.INDICES] = np.broadcast_to(np.zeros((), fmt.INDEX_DTYPE), (ni,))
+    views[K.INSTANCES] = np.zeros(0, fmt.INSTANCE_DTYPE)
+    check_tables(views, source.path, elements=False)
+    for kind in TABLE_SECTIONS:
+        source.verify(kind, crcs.get(kind))
+    return Tables(path=source.path, meshes=arrays[K.MESHES], groups=arrays[K.GROUPS],
+                  geometries=arrays[K.GEOMETRIES], tlas_instances=arrays[K.TLAS_INSTANCES],
+                  materials=arrays[K.MATERIALS], vertex_count=nv, index_count=ni)
+
+
+def element_checks(tables: Tables) -> dict[fmt.SectionKind, Check]:
+    """The chunk checks of the vertex and index bytes: `check_tables`' per-element rules, run
+    on each chunk against only the meshes that chunk overlaps."""
+    meshes, path = tables.meshes, tables.path
+    index_end = np.cumsum(meshes["index_count"].astype(np.int64))
+    vsize, isize = fmt.VERTEX_DTYPE.itemsize, fmt.INDEX_DTYPE.itemsize
+
+    def indices(chunk: np.ndarray, at: int) -> None:
+        first = at // isize
+        lo = int(np.searchsorted(index_end, first, side="right"))
+        hi = int(np.searchsorted(index_end, first + len(chunk) // isize, side="left")) + 1
+        check_index_span(meshes[lo:hi], chunk.view(fmt.INDEX_DTYPE), first, path)
+
+    def vertices(chunk: np.ndarray, at: int) -> None:
+        check_vertex_span(meshes, chunk.view(fmt.VERTEX_DTYPE), at // vsize, path)
+
+    return {K.VERTICES: vertices, K.INDICES: indices}
+
+
+# --- worker threads ---------------------------------------------------------------------------
+
+@dataclass
+class GroupResult:
+    span_s: float
+    """Seconds from the group's first task's start to its last one's end: the copy's own span."""
+    crcs: dict[fmt.SectionKind, int]
+    """CRC-32 of each section whose tasks computed one, combined in order."""
+
+
+class Uploader:
+    """Checked copies on worker threads, in named groups so a phase waits only for its own."""
+
+    def __init__(self, threads: int) -> None:
+        threads = threads or max(1, min(8, os.cpu_count() or 1))
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="himalaya-upload")
+        self._tasks: dict[str, list[tuple[fmt.SectionKind, Future]]] = {}
+        self.threads = threads
+        self.bounced = 0
+        """Steps that went through a bounce buffer (destination not host-cached, or the
+        kernel refused to read into it)."""
+        self._lock = threading.Lock()
+
+    def transfer(self, group: str, kind: fmt.SectionKind, read: Reader, dst: np.ndarray,
+                 check: Check | None, direct: bool, itemsize: int, *, crc: bool) -> None:
+        """Queue `dst` (uint8) filled by `read`, in tasks of whole elements of `itemsize`."""
+        step = max(itemsize, STEP - STEP % itemsize)
+        span = step * max(1, UPLOAD_CHUNK // step)
+        tasks = self._tasks.setdefault(group, [])
+        for a in range(0, len(dst), span):
+            b = min(a + span, len(dst))
+            tasks.append((kind, self._pool.submit(self._run, read, dst[a:b], a, step, check,
+                                                  direct, crc)))
+
+    def wait(self, group: str) -> GroupResult:
+        """Block until every task of `group` has ended, then re-raise the first error."""
+        tasks = self._tasks.pop(group, [])
+        try:
+            results = [(kind, f.result()) for kind, f in tasks]
+        except BaseException:
+            wait_all([f for _, f in tasks])  # the others may still be writing: let them end
+            raise
+        crcs: dict[fmt.SectionKind, int] = {}
+        for kind, (_, _, crc, length) in results:
+            if crc is not None:
+                crcs[kind] = crc32_combine(crcs[kind], crc, length) if kind in crcs else crc
+        span = (max(r[1] for _, r in results) - min(r[0] for _, r in results)
+                if results else 0.0)
+        return GroupResult(span_s=span, crcs=crcs)
+
+    def close(self) -> None:
+        """Cancel what has not started, wait for what has: nothing writes into freed memory."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def _run(self, read: Reader, dst: np.ndarray, at: int, step: int, check: Check | None,
+             direct: bool, want_crc: bool) -> tuple[float, float, int | None, int]:
+        t0 = time.perf_counter()
+        crc = 0
+        bounce = _bounce(step) if not direct else None
+        for a in range(0, len(dst), step):
+            b = min(a + step, len(dst))
+            target = chunk = dst[a:b]
+            if bounce is None:
+                try:
+                    read(target, at + a)
+                except _ReadRefused:  # a sandbox may not read into a device mapping
+                    bounce = _bounce(step)
+            if bounce is not None:
+                chunk = bounce[:b - a]
+                try:
+                    read(chunk, at + a)
+                except _ReadRefused as exc:  # not even into private memory: a real I/O error
+                    raise exc.error from None
+                with self._lock:
+                    self.bounced += 1
+            if check is not None:
+                check(chunk, at + a)  # on the bytes that will reach the device, before they do
+            if want_crc:
+                crc = zlib.crc32(chunk, crc)
+            if chunk is not target:
+                np.copyto(target, chunk)
+        return t0, time.perf_counter(), crc if want_crc else None, len(dst)
+
+
+Reader = Callable[[np.ndarray, int], None]
+"""Fills a uint8 array with the section's bytes at an offset."""
+
+
+class _ReadRefused(Exception):
+    """The kernel would not read into this destination (EFAULT: a device mapping); `error` is
+    what to raise if it refuses a private bounce buffer too."""
+
+    def __init__(self, error: SceneFormatError) -> None:
+        super().__init__(str(error))
+        self.error = error
+
+
+_local = threading.local()
+
+
+def _bounce(step: int) -> np.ndarray:
+    """This thread's bounce buffer of at least `step` bytes, reused across tasks."""
+    buf = getattr(_local, "bounce", None)
+    if buf is None or len(buf) < step:
+        buf = _local.bounce = np.empty(step, np.uint8)
+    return buf
+
+
+def _file_reader(fd: int, base: int, path: str) -> Reader:
+    def read(dst: np.ndarray, at: int) -> None:
+        view = memoryview(dst)
+        done = 0
+        while done < len(view):
+            try:
+                n = os.preadv(fd, [view[done:]], base + at + done)
+            except OSError as exc:
+                error = SceneFormatError(path, f"cannot read: {exc.strerror or exc}",
+                                         SceneCode.IO)
+                if exc.errno == errno.EFAULT:
+                    raise _ReadRefused(error) from None
+                raise error from None
+            if n <= 0:
+                raise SceneFormatError(
+                    path, f"the file ended {len(view) - done} bytes early at byte "
+                    f"{base + at + done}: it was truncated after runtime.open",
+                    SceneCode.CHANGED)
+            done += n
+    return read
+
+
+def _array_reader(src: np.ndarray) -> Reader:
+    def read(dst: np.ndarray, at: int) -> None:
+        np.copyto(dst, src[at:at + len(dst)])  # releases the GIL for a plain byte copy
+    return read
+
+
+# --- CRC-32 of a section copied in chunks -----------------------------------------------------
+
+_CRC_POLY = 0xEDB88320
+
+
+def _multmodp(a: int, b: int) -> int:
+    """a * b modulo the CRC-32 polynomial (reflected bit order, as zlib)."""
+    m, p = 1 << 31, 0
+    while True:
+        if a & m:
+            p ^= b
+            if not a & (m - 1):
+                return p
+        m >>= 1
+        b = (b >> 1) ^ _CRC_POLY if b & 1 else b >> 1
+
+
+def _x2n_table() -> list[int]:
+    table, p = [], 1 << 30  # x^1
+    for _ in range(32):
+        table.append(p)
+        p = _multmodp(p, p)
+    return table
+
+
+_X2N = _x2n_table()
+_SHIFTS: dict[int, int] = {}
+
+
+def _x8nmodp(n: int) -> int:
+    """x^(8n) modulo the polynomial: the operator that appends n zero bytes (cached per n)."""
+    p = _SHIFTS.get(n)
+    if p is None:
+        p, k, m = 1 << 31, 3, n
+        while m:
+            if m & 1:
+                p = _multmodp(_X2N[k & 31], p)
+            m >>= 1
+            k += 1
+        _SHIFTS[n] = p
+    return p
+
+
+def crc32_combine(crc1: int, crc2: int, len2: int) -> int:
+    """CRC-32 of A + B from crc32(A), crc32(B) and len(B) (zlib's crc32_combine, which
+    Python's zlib does not expose): chunks are CRC'd on several threads, then combined."""
+    return _multmodp(_x8nmodp(len2), crc1) ^ crc2
+
+
+# --- device buffers ---------------------------------------------------------------------------
+
+def start_inputs(device: Device, tables: Tables, source: Source, uploader: Uploader,
                  buffers: dict[str, Buffer]) -> tuple[list[tuple[Buffer, Buffer]], int]:
     """Create the ``vertices`` and ``indices`` buffers (and their staging buffers, named
-    ``staging_*``) in `buffers` and queue their bytes on the workers as group "inputs".
+    ``staging_*``) in `buffers` and queue their checked copies on the workers as group
+    "inputs".
 
     The buffers' addresses are valid on return, their contents only after `finish_inputs`.
     Returns the (staging, destination) pairs and the bytes queued.
     """
     staged: list[tuple[Buffer, Buffer]] = []
     nbytes_total = 0
-    for name, kind, extra in (
-            ("vertices", fmt.SectionKind.VERTICES, vk.VK_BUFFER_USAGE_VERTEX_BUFFER_BIT),
-            ("indices", fmt.SectionKind.INDICES, vk.VK_BUFFER_USAGE_INDEX_BUFFER_BIT)):
-        view = getattr(scene, name)
-        nbytes = len(view) * fmt.SECTION_DTYPES[kind].itemsize
+    checks = element_checks(tables)
+    for name, kind, count, extra in (
+            ("vertices", K.VERTICES, tables.vertex_count, vk.VK_BUFFER_USAGE_VERTEX_BUFFER_BIT),
+            ("indices", K.INDICES, tables.index_count, vk.VK_BUFFER_USAGE_INDEX_BUFFER_BIT)):
+        nbytes = count * fmt.SECTION_DTYPES[kind].itemsize
         buf, stage = input_buffer(device, nbytes, INPUT_USAGE | extra)
         buffers[name] = buf
         if stage is not None:
             buffers["staging_" + name] = stage
             staged.append((stage, buf))
-        source.fill(uploader, "inputs", kind, view, (stage or buf).view()[:nbytes])
+        target = stage or buf
+        source.queue(uploader, "inputs", kind, target.view()[:nbytes], checks[kind],
+                     target.host_cached)
         nbytes_total += nbytes
     return staged, nbytes_total
 
 
-def finish_inputs(device: Device, uploader: Uploader, staged: list[tuple[Buffer, Buffer]],
-                  buffers: dict[str, Buffer]) -> tuple[float, float, float]:
-    """Wait for group "inputs", run the staging copies and free the staging buffers.
+def finish_inputs(device: Device, uploader: Uploader, source: Source,
+                  staged: list[tuple[Buffer, Buffer]], buffers: dict[str, Buffer]
+                  ) -> tuple[float, float, float]:
+    """Wait for group "inputs", verify their CRCs and that the file did not change, then run
+    the staging copies and free the staging buffers.
 
     Returns (the copy's own span, the wall time waited for it, the staging submission's time).
     """
     t = time.perf_counter()
-    copy_s = uploader.wait("inputs")
+    result = uploader.wait("inputs")
     wait_s = time.perf_counter() - t
+    for kind in (K.VERTICES, K.INDICES):
+        source.verify(kind, result.crcs.get(kind))
+    source.check_unchanged()
     staging_s = copy_staged(device, staged)
     for name in ("vertices", "indices"):
         device.destroy_buffer(buffers.pop("staging_" + name, None))
-    return copy_s, wait_s, staging_s
-
-
-def read_instances(scene: Any, source: Source, uploader: Uploader) -> np.ndarray:
-    """A host array the TLAS instance table is being read into on the workers (group
-    "instances"): the build patches BLAS addresses into it before it goes to the device."""
-    inst = np.empty(len(scene.tlas_instances), fmt.TLAS_INSTANCE_DTYPE)
-    source.fill(uploader, "instances", fmt.SectionKind.TLAS_INSTANCES, scene.tlas_instances,
-                inst.view(np.uint8))
-    return inst
+    return result.span_s, wait_s, staging_s
 
 
 def upload_table(device: Device, data: np.ndarray, usage: int,
                  uploader: Uploader | None = None) -> Buffer:
-    """One buffer holding `data`: one memmove into mapped memory, or with `uploader` a copy on
-    its workers (a table of tens of MiB, as a million TLAS instances are); through a staging
-    copy where the device needs one. On failure nothing it created is left."""
+    """One buffer holding `data` (a private host array: nothing to check): one memmove into
+    mapped memory, or with `uploader` a copy on its workers (a table of tens of MiB, as a
+    million TLAS instances are); through a staging copy where the device needs one. On failure
+    nothing it created is left."""
     nbytes = int(data.nbytes)
     src = np.ascontiguousarray(data).reshape(-1).view(np.uint8)
     buf, stage = input_buffer(device, nbytes, usage)
@@ -223,7 +493,8 @@ def upload_table(device: Device, data: np.ndarray, usage: int,
         if uploader is None:
             target.write(0, src, nbytes)
         else:
-            uploader.copy("table", src, target.view()[:nbytes])
+            uploader.transfer("table", K.TLAS_INSTANCES, _array_reader(src),
+                              target.view()[:nbytes], None, True, 1, crc=False)
             uploader.wait("table")
         if stage is not None:
             copy_staged(device, [(stage, buf)])
@@ -272,63 +543,3 @@ def copy_staged(device: Device, pairs: list[tuple[Buffer, Buffer]]) -> float:
                        | vk.VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR)
 
     return device.submit(record)
-
-
-# --- helpers ----------------------------------------------------------------------------------
-
-def _pread_exact(fd: int, offset: int, dst: np.ndarray, fallback: np.ndarray
-                 ) -> tuple[float, float, bool]:
-    """Read `len(dst)` file bytes at `offset` into `dst`; if the kernel refuses (a sandbox may
-    not read into a device mapping), copy the same checked bytes from `fallback` instead."""
-    t0 = time.perf_counter()
-    view = memoryview(dst)
-    done = 0
-    try:
-        while done < len(view):
-            n = os.preadv(fd, [view[done:]], offset + done)
-            if n <= 0:
-                raise OSError(f"file ended {len(view) - done} bytes early at {offset + done}")
-            done += n
-    except OSError:
-        np.copyto(dst, fallback)
-        return t0, time.perf_counter(), True
-    return t0, time.perf_counter(), False
-
-
-def _copy_span(src: np.ndarray, dst: np.ndarray) -> tuple[float, float, bool]:
-    t0 = time.perf_counter()
-    np.copyto(dst, src)  # releases the GIL for a plain byte copy
-    return t0, time.perf_counter(), False
-
-
-def _open_same_file(path: Any, ident: tuple[int, int, int, int]) -> int | None:
-    """A read-only descriptor of `path` if it is still the file `runtime.open` checked (a cook
-    that replaced it by rename, or an edit, voids the check: the mapping still holds the old
-    bytes, so the caller copies from there instead)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
-    except (OSError, TypeError):
-        return None
-    st = os.fstat(fd)
-    if (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns) != tuple(ident):
-        os.close(fd)
-        return None
-    return fd
-
-
-def _section_range(scene: Any, kind: fmt.SectionKind) -> tuple[int, int]:
-    row = scene.sections[scene.sections["kind"] == int(kind)][0]
-    return int(row["offset"]), int(row["byte_size"])
-
-
-def _advise(scene: Any, offset: int, nbytes: int) -> None:
-    """Sequential read-ahead hints for a copy out of the mapping (advice only: failure is fine)."""
-    buf = getattr(scene, "_buffer", None)
-    if not isinstance(buf, mmap.mmap) or nbytes <= 0:
-        return
-    start = offset - offset % mmap.PAGESIZE
-    for advice in (mmap.MADV_SEQUENTIAL, mmap.MADV_WILLNEED):
-        try:
-            buf.madvise(advice, start, offset + nbytes - start)
-        except (OSError, ValueError):
-            return

@@ -96,15 +96,17 @@ def test_views_are_zero_copy_and_read_only(tmp_path) -> None:
     p = tmp_path / "s.hscene"
     p.write_bytes(build_scene_bytes(t, flags=0, input_hash=bytes(32)))
     with runtime.open(p) as scene:
-        # Zero-copy: each view starts exactly at its section's offset inside the one mapping.
-        base = scene.sections.ctypes.data - fmt.HEADER_DTYPE.itemsize
+        # Zero-copy: each view starts exactly at its section's offset inside the one mapping
+        # (the section table itself is a private copy, which a rewrite of the file cannot move).
+        bases = set()
         for entry, name in zip(scene.sections, ("vertices", "indices", "meshes", "instances",
                                                 "groups", "geometries", "tlas_instances",
                                                 "materials"), strict=False):
             view = getattr(scene, name)
             if view.size:
-                assert view.ctypes.data == base + int(entry["offset"]), name
-        assert not scene.materials.flags.writeable
+                bases.add(view.ctypes.data - int(entry["offset"]))
+        assert len(bases) == 1
+        assert not scene.materials.flags.writeable and not scene.sections.flags.writeable
         assert scene.metadata == {"source": "empty"}
 
 

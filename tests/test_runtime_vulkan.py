@@ -22,6 +22,7 @@ import runtime
 from runtime import accel, upload
 from runtime import format as fmt
 from runtime import synthetic as syn
+from runtime.checks import SceneCode
 from tests.support import gltf_reference
 
 vk_binding = pytest.importorskip("vulkan")
@@ -410,52 +411,55 @@ def _trace_mixed(gpu: Any, scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return o, d, gpu.trace(o, d)
 
 
-def test_opened_scene_is_read_from_its_file_without_revalidation(device: Device,
-                                                                 tmp_path: Path) -> None:
-    """A scene from runtime.open gets only the device-limit checks and its bytes come from the
-    file; the mapping path and a fully re-validated load trace identically."""
+def test_opened_scene_is_read_from_its_file_and_checked_as_copied(device: Device,
+                                                                  tmp_path: Path) -> None:
+    """A scene from runtime.open is read through the descriptor open kept, its CRCs verified
+    again on the copy; a scene whose every view a caller replaced is copied from the arrays;
+    both trace identically."""
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "opened", tables)
     gpu = device.load(scene)
-    assert gpu.stats["validated"] == "limits" and gpu.stats["upload_source"] == "file"
+    assert gpu.stats["upload_source"] == "file" and gpu.stats["checksums"] == "verified"
     o, d, ref = _trace_mixed(gpu, scene)
     t_ref, _ = brute_force(_world_triangles(scene)[0], o, d)
     assert np.array_equal(ref["hit"], np.isfinite(t_ref)) and ref["hit"].any()
-    mapped = device.load(scene, upload="mapping")
-    assert mapped.stats["upload_source"] == "mapping"
-    unverified = runtime.open(scene.path)
-    unverified.verified = None
-    full = device.load(unverified)
-    assert full.stats["validated"] == "full" and full.stats["upload_source"] == "arrays"
-    for g in (mapped, full):
+    unchecked = runtime.open(scene.path, verify_checksums=False)
+    fast = device.load(unchecked)
+    assert fast.stats["upload_source"] == "file" and fast.stats["checksums"] == "not verified"
+    copied = runtime.open(scene.path)
+    for name in fmt.SECTION_ATTRIBUTES.values():
+        if name != "metadata":
+            setattr(copied, name, np.array(getattr(copied, name)))
+    full = device.load(copied)
+    assert full.stats["upload_source"] == "arrays"
+    for g in (fast, full):
         r = g.trace(o, d)
         assert np.array_equal(r["hit"], ref["hit"])
         assert np.array_equal(r["t"], ref["t"]) and np.array_equal(r["primitive"],
                                                                    ref["primitive"])
         g.close()
     gpu.close()
-    with pytest.raises(ValueError, match="upload"):
-        device.load(scene, upload="mmap")
 
 
 def test_replaced_view_voids_the_open_check(device: Device, tmp_path: Path) -> None:
-    """Assigning a new (bad) array to an opened Scene sends it through the full validation,
-    which rejects it before any build: the verified flag alone is not trusted."""
+    """Assigning a new (bad) array to an opened Scene makes the load copy that array instead
+    of the file's section, and check it as copied: the bad index is refused before any build."""
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "replaced", tables)
-    assert upload.verified_file(scene) is not None
+    assert scene.file_section(fmt.SectionKind.INDICES) is not None
     idx = np.array(scene.indices)
     idx[5] = 10_000
     scene.indices = idx
-    assert upload.verified_file(scene) is None
-    with pytest.raises(runtime.SceneFormatError, match="outside its mesh"):
+    assert scene.file_section(fmt.SectionKind.INDICES) is None
+    with pytest.raises(runtime.SceneFormatError, match="outside its mesh") as refused:
         device.load(scene)
+    assert refused.value.code == SceneCode.RANGE
 
 
 def test_file_replaced_after_open_uploads_the_checked_bytes(device: Device,
                                                             tmp_path: Path) -> None:
-    """A cook that renames a new file over an opened one: the load copies the bytes the open
-    checked (from the mapping), not the new file's."""
+    """A cook that renames a new file over an opened one: the load reads the inode the open
+    checked (through the descriptor it kept), not the new file."""
     first = syn.scene_tables([[syn.grid_mesh(3, z=0.0)]], [syn.Placement(0)])
     second = syn.scene_tables([[syn.grid_mesh(3, z=-0.5)]], [syn.Placement(0)])
     scene = _write(tmp_path, "swap", first)
@@ -463,27 +467,35 @@ def test_file_replaced_after_open_uploads_the_checked_bytes(device: Device,
     write_scene(other, second, flags=0, input_hash=bytes(32))
     os.replace(other, scene.path)
     gpu = device.load(scene)
-    assert gpu.stats["upload_source"] == "mapping"
+    assert gpu.stats["upload_source"] == "file" and gpu.stats["checksums"] == "verified"
     r = gpu.trace(np.array([[0.1, 0.1, 1.0]], np.float32), np.array([[0, 0, -1.0]], np.float32))
     assert r["hit"][0]
     np.testing.assert_allclose(r["t"], [1.0], atol=1e-6)  # the z=0 grid of the opened file
     gpu.close()
 
 
-def test_refused_file_read_falls_back_to_the_mapping(device: Device, tmp_path: Path,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    """Where the kernel will not read into mapped device memory, the checked mapping bytes are
-    copied instead and the scene still traces right."""
-    def refuse(*args: Any) -> int:
-        raise OSError(14, "Bad address")
+def test_refused_file_read_goes_through_the_bounce_buffer(device: Device, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    """Where the kernel will not read into mapped device memory (EFAULT), the bytes are read
+    into a private bounce buffer, checked there and copied on; the scene still traces right."""
+    real = os.preadv
+    refused: list[int] = []
+
+    def refuse_once_per_task(fd: int, buffers: Any, offset: int) -> int:
+        if len(buffers[0]) > upload.STEP // 2 or not refused:
+            refused.append(offset)
+            if len(refused) % 2:
+                raise OSError(14, "Bad address")
+        return real(fd, buffers, offset)
 
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "refused", tables)
     ref = device.load(scene)
-    monkeypatch.setattr(upload.os, "preadv", refuse)
+    monkeypatch.setattr(upload.os, "preadv", refuse_once_per_task)
     gpu = device.load(scene)
-    assert gpu.stats["upload_source"] == "file" and gpu.stats["upload_read_fallbacks"] >= 3
-    assert ref.stats["upload_read_fallbacks"] == 0
+    assert refused and gpu.stats["upload_bounced_steps"] >= 1
+    assert gpu.stats["upload_source"] == "file" and gpu.stats["checksums"] == "verified"
     o, d, r = _trace_mixed(gpu, scene)
     r_ref = ref.trace(o, d)
     assert r["hit"].any() and np.array_equal(r["t"], r_ref["t"])
