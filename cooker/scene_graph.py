@@ -90,35 +90,23 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
     n_meshes = len(g.meshes or [])
 
     locals_ = _local_matrices(doc)
-    visited = np.zeros(len(nodes), dtype=bool)
+    order = _walk(doc, roots, scene)
+    _charge_placements(doc, reader, [i for i, _ in order], n_meshes)
     # Blocks of placements (one per mesh node; k copies for an instanced node), joined once at
     # the end: no Python work per instanced copy.
     out_node: list[np.ndarray] = []
     out_world: list[np.ndarray] = []
     copies = 0
-    stack: list[tuple[int, np.ndarray, str]] = []
-    for i, root in reversed(list(enumerate(roots))):
-        stack.append((root, np.eye(4), f"/scenes/{scene}/nodes/{i}"))
-    while stack:
-        index, parent, ptr = stack.pop()
-        if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(nodes):
-            raise doc.error(Code.REFERENCE, ptr, f"node {index!r} does not exist")
-        if visited[index]:
-            raise doc.error(Code.NODE_GRAPH, f"/nodes/{index}", "node reached twice: a cycle or "
-                            "a node with more than one parent")
-        visited[index] = True
+    worlds = np.empty((len(order), 4, 4))
+    for pos, (index, parent) in enumerate(order):  # pre-order: a parent's world comes first
+        worlds[pos] = locals_[index] if parent < 0 else worlds[parent] @ locals_[index]
         node = nodes[index]
-        world = parent @ locals_[index]
         if node.mesh is not None:
-            mats, instanced = _mesh_node_worlds(doc, reader, index, node, world, n_meshes)
+            mats, instanced = _mesh_node_worlds(doc, reader, index, node, worlds[pos],
+                                                n_meshes)
             copies += mats.shape[0] if instanced else 0
             out_node.append(np.full(mats.shape[0], index, dtype=np.int64))
             out_world.append(mats)
-        children = node.children or []
-        if not isinstance(children, list):
-            raise doc.error(Code.SCHEMA, f"/nodes/{index}/children", "must be an array")
-        for c in range(len(children) - 1, -1, -1):
-            stack.append((children[c], world, f"/nodes/{index}/children/{c}"))
 
     node_arr = np.concatenate(out_node) if out_node else np.zeros(0, np.int64)
     # Per node, not per copy; nodes outside the scene may hold anything (never read then).
@@ -128,29 +116,66 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
         np.float64)
     _check_worlds(doc, node_arr, world_arr)
     return (Placements(node_arr, mesh_arr, world_arr, scene),
-            TraversalStats(int(visited.sum()), copies, scene))
+            TraversalStats(len(order), copies, scene))
+
+
+def _walk(doc: Document, roots: list[object], scene: int) -> list[tuple[int, int]]:
+    """The scene's nodes depth-first in pre-order, each with its parent's position in the list
+    (-1 for a root); a node reached twice, a missing node or a bad children array is refused."""
+    nodes = doc.gltf.nodes or []
+    visited = np.zeros(len(nodes), dtype=bool)
+    order: list[tuple[int, int]] = []
+    stack = [(root, -1, f"/scenes/{scene}/nodes/{i}") for i, root in enumerate(roots)][::-1]
+    while stack:
+        index, parent, ptr = stack.pop()
+        if type(index) is not int or not 0 <= index < len(nodes):
+            raise doc.error(Code.REFERENCE, ptr, f"node {index!r} does not exist")
+        if visited[index]:
+            raise doc.error(Code.NODE_GRAPH, f"/nodes/{index}", "node reached twice: a cycle or "
+                            "a node with more than one parent")
+        visited[index] = True
+        order.append((index, parent))
+        children = nodes[index].children or []
+        if not isinstance(children, list):
+            raise doc.error(Code.SCHEMA, f"/nodes/{index}/children", "must be an array")
+        here = len(order) - 1
+        for c in range(len(children) - 1, -1, -1):
+            stack.append((children[c], here, f"/nodes/{index}/children/{c}"))
+    return order
+
+
+def _charge_placements(doc: Document, reader: AccessorReader, order: list[int],
+                       n_meshes: int) -> None:
+    """Every placement the walk will make, charged before any world matrix exists: 256 nodes
+    sharing one 2^18-copy instancing accessor are 2^26 instances (tens of GB) and are refused
+    here, in milliseconds, naming the node at which the budget runs out."""
+    assert doc.budget is not None
+    for index in order:
+        node = (doc.gltf.nodes or [])[index]
+        if node.mesh is None:
+            continue
+        if type(node.mesh) is not int or not 0 <= node.mesh < n_meshes:
+            raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
+                            f"mesh {node.mesh!r} does not exist")
+        exts = node.extensions if isinstance(node.extensions, dict) else {}
+        inst = exts.get(INSTANCING)
+        copies = 1 if inst is None else _instance_count(doc, reader, index, inst)
+        primitives = len(doc.gltf.meshes[node.mesh].primitives or [])
+        doc.budget.charge(copies * (PLACEMENT_BYTES + INSTANCE_BYTES * primitives),
+                          f"/nodes/{index}", f"placing {copies} "
+                          f"{'copy' if copies == 1 else 'copies'} of a mesh of {primitives} "
+                          f"primitive{'' if primitives == 1 else 's'}")
 
 
 def _mesh_node_worlds(doc: Document, reader: AccessorReader, index: int, node: Node,
                       world: np.ndarray, n_meshes: int) -> tuple[np.ndarray, bool]:
     """(k, 4, 4) world matrices of a mesh node (k copies with EXT_mesh_gpu_instancing), and
     whether the node is instanced."""
-    if type(node.mesh) is not int or not 0 <= node.mesh < n_meshes:
-        raise doc.error(Code.REFERENCE, f"/nodes/{index}/mesh",
-                        f"mesh {node.mesh!r} does not exist")
+    # node.mesh names an existing mesh: _charge_placements checked every mesh node first
     exts = node.extensions or {}
     if not isinstance(exts, dict):
         raise doc.error(Code.SCHEMA, f"/nodes/{index}/extensions", "must be an object")
     inst = exts.get(INSTANCING)
-    ptr = f"/nodes/{index}"
-    copies = 1 if inst is None else _instance_count(doc, reader, index, inst)
-    # Charged before the copies' matrices exist: 256 nodes sharing one 2^18-element
-    # instancing accessor would otherwise place 2^26 instances (tens of GB) before any check.
-    primitives = len(doc.gltf.meshes[node.mesh].primitives or [])
-    assert doc.budget is not None
-    doc.budget.charge(copies * (PLACEMENT_BYTES + INSTANCE_BYTES * primitives), ptr,
-                      f"placing {copies} {'copy' if copies == 1 else 'copies'} of a mesh of "
-                      f"{primitives} primitives")
     if inst is None:
         return world[None], False
     return world @ _instancing_matrices(doc, reader, index, inst), True
