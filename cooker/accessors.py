@@ -141,7 +141,8 @@ class AccessorReader:
 
     def _decode(self, index: int, pointer: str) -> np.ndarray:
         acc, ptr, dtype, ncomp, count = self._layout(index, pointer)
-        self.decoded.charge(count * ncomp * dtype.itemsize, f"{ptr}/count",
+        # the elements, and a float64 working copy (validate's bounds, the cook's conversions)
+        self.decoded.charge(count * ncomp * (dtype.itemsize + 8), f"{ptr}/count",
                             f"decoding {count} {acc.type} elements")
         if acc.bufferView is None:
             out = np.zeros((count, ncomp), dtype=dtype)

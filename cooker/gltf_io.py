@@ -90,6 +90,7 @@ class MemoryBudget:
         self.limit = limit
         self.file = file
         self.used = 0
+        self._charged: set[object] = set()
 
     def charge(self, nbytes: int, pointer: str, what: str) -> None:
         """Commit `nbytes` for `what`; E_LIMIT (naming the object) when the budget is spent."""
@@ -99,6 +100,12 @@ class MemoryBudget:
                             f"{format_bytes(self.limit - self.used)} left of the memory budget "
                             f"{format_bytes(self.limit)} (raise with --max-memory)")
         self.used += nbytes
+
+    def charge_once(self, key: object, nbytes: int, pointer: str, what: str) -> None:
+        """`charge`, unless `key` was charged already (a stage that two callers run)."""
+        if key not in self._charged:
+            self.charge(nbytes, pointer, what)
+            self._charged.add(key)
 
 
 def format_bytes(n: int) -> str:

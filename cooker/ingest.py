@@ -92,7 +92,7 @@ def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandle
     """
     stats = IngestStats()
     n_materials = len(doc.gltf.materials or [])
-    _charge_plan(doc, reader, unweld_all)
+    charge_plan(doc, reader, unweld_all)
     meshes: list[list[SourcePrimitive]] = []
     for m, mesh in enumerate(doc.gltf.meshes or []):
         prims: list[SourcePrimitive] = []
@@ -127,8 +127,11 @@ def primitive_pointer(mesh: int, primitive: int) -> str:
     return f"/meshes/{mesh}/primitives/{primitive}"
 
 
-def _charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool) -> None:
-    """Charge every primitive's estimated cook to the budget before anything is decoded."""
+def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False) -> None:
+    """Charge every primitive's estimated cook to the budget before anything is decoded.
+
+    Once per document and primitive: `validate` charges it before decoding every accessor and
+    then reads the primitives through `ingest`, which does not charge them again."""
     assert doc.budget is not None
     materials = doc.gltf.materials or []
     for m, mesh in enumerate(doc.gltf.meshes or []):
@@ -137,7 +140,8 @@ def _charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool) -> Non
                 cost = plan_bytes(reader, m, p, prim, materials, unweld_all)
             except CookError:
                 continue  # an unreadable count: read_primitive reports it with its context
-            doc.budget.charge(cost, primitive_pointer(m, p), "cooking the primitive")
+            doc.budget.charge_once(("primitive", m, p), cost, primitive_pointer(m, p),
+                                   "cooking the primitive")
 
 
 def plan_bytes(reader: AccessorReader, m: int, p: int, prim: Any, materials: list[Any],
