@@ -25,6 +25,7 @@ from ..cook import CookOptions, cook
 from ..errors import Code, CookError
 from ..findings import Findings
 from ..gltf_io import SUPPORTED_EXTENSIONS, Document, load, resolve_inside
+from ..ingest import charge_plan
 from ..scene_graph import INSTANCING, Placements, traverse
 from .config import ValidateConfig
 from .geometry import check_accessors, check_groups, check_primitive, read_primitives
@@ -91,6 +92,7 @@ def _validate_document(doc: Document, out: Findings) -> None:
     _check_images(doc, out)
     reader = AccessorReader(doc)
     check_accessors(doc, reader, out)
+    charge_plan(doc, reader)  # what the cook will hold, refused before any accessor is decoded
     meshes = read_primitives(doc, reader, out)
     for prims in meshes:
         for src in prims:
