@@ -92,8 +92,8 @@ def _validate_document(doc: Document, out: Findings) -> None:
     _check_images(doc, out)
     reader = AccessorReader(doc)
     charge_plan(doc, reader)  # what the cook will hold, refused before any accessor is decoded
-    meshes = read_primitives(doc, reader, out)
     check_accessors(doc, reader, out)
+    meshes = read_primitives(doc, reader, out)
     for prims in meshes:
         for src in prims:
             check_primitive(doc, reader, src, out)
