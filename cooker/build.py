@@ -446,19 +446,29 @@ def discover(sources: Sequence[str | os.PathLike[str]], out_dir: str | os.PathLi
              options: Mapping[str, Any] | None = None, naming: str = DEFAULT_NAMING) -> list[Job]:
     """Jobs for files, folders (recursive: *.gltf, *.glb) and globs, sorted by output.
 
-    A file's root is its folder, a folder's root itself, a glob's root the folder before its
-    first wildcard; each output is the source's path under its root, mirrored under `out_dir`.
+    A folder's root is itself, a glob's the folder before its first wildcard, and the files
+    named one by one share one root: the deepest folder holding all of them (so `a/x.gltf
+    b/x.gltf` cook to `a/x.hscene` and `b/x.hscene`). Each output is the source's path under
+    its root, mirrored under `out_dir`.
     """
     opts = normalize_options(options or {})
     found: dict[Path, tuple[Path, dict[str, Any]]] = {}
+    files: list[Path] = []
     for src in sources:
         for path, root in _expand(str(src)):
-            found.setdefault(path, (root, opts))
+            if root is None:
+                files.append(path)
+            else:
+                found.setdefault(path, (root, opts))
+    if files:
+        common = Path(os.path.commonpath([p.parent for p in files]))
+        for path in files:
+            found.setdefault(path, (common, opts))
     return _jobs(found, Path(out_dir), naming)
 
 
-def _expand(arg: str) -> list[tuple[Path, Path]]:
-    """(absolute source, its root) for one command-line source."""
+def _expand(arg: str) -> list[tuple[Path, Path | None]]:
+    """(absolute source, its root) for one command-line source; None: a file named itself."""
     if glob.has_magic(arg):
         root = Path(_glob_root(arg)).absolute()
         hits = sorted(Path(p).absolute() for p in glob.glob(arg, recursive=True))
@@ -467,7 +477,7 @@ def _expand(arg: str) -> list[tuple[Path, Path]]:
     if path.is_dir():
         return [(p, path) for p in _walk(path)]
     if path.is_file():
-        return [(path, path.parent)]
+        return [(path, None)]
     raise BuildConfigError(f"{arg}: no such file or folder")
 
 

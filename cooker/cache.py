@@ -30,7 +30,6 @@ import functools
 import hashlib
 import json
 import os
-import secrets
 import stat
 import sys
 import time
@@ -285,7 +284,7 @@ def _link(entry: Entry, output: Path, protect: Collection[FileId]) -> bool:
         return False
     folder = output.parent
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f"{TEMP_PREFIX}{secrets.token_hex(4)}{TEMP_SUFFIX}"
+    tmp = folder / f"{TEMP_PREFIX}{os.urandom(4).hex()}{TEMP_SUFFIX}"
     try:
         os.link(entry.path, tmp)
     except OSError:
@@ -297,9 +296,11 @@ def _link(entry: Entry, output: Path, protect: Collection[FileId]) -> bool:
             return False
         os.utime(tmp)
         os.replace(tmp, output)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            return False  # the copy tries again, and reports a failure as an OutputError
         raise
     _fsync_dir(folder)
     return True

@@ -61,6 +61,9 @@ def test_outputs_mirror_the_source_tree_for_folders_files_and_globs(tmp_path: Pa
     assert [j.name for j in by_glob] == ["a1/a1.gltf", "a3/a3.gltf"]
     by_file = discover([src / "set0" / "a2" / "a2.gltf"], tmp_path / "out")
     assert [(j.name, Path(j.output).name) for j in by_file] == [("a2.gltf", "a2.hscene")]
+    by_files = discover([src / "set0" / "a2" / "a2.gltf", src / "set1" / "a3" / "a3.gltf"],
+                        tmp_path / "out")
+    assert [j.name for j in by_files] == ["set0/a2/a2.gltf", "set1/a3/a3.gltf"]
 
 
 def test_two_sources_mapping_to_one_output_are_a_usage_error(tmp_path: Path) -> None:

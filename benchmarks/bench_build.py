@@ -1,0 +1,184 @@
+"""Batch builds over the public corpus, as a pipeline runs them, against per-file tool loops.
+
+Measured in one run, each as a new user would (wall time of the whole command, start-up
+included): a cold `build` with `--jobs 1` and with every `--jobs` up to the cores (the scaling
+chart), a warm `build` where every asset is a cache hit, ninja over `build --ninja` (cold, and
+the no-op run), a loop of one `himalaya-cook cook` process per file, and per-file loops of
+`gltfpack -noq -gt` and `gltf-transform tangents` (npm packages installed into
+build/npm when absent; their columns are left out when npm cannot install them). The workload
+is the cookable corpus (every positive, uncompressed main file), or synthetic assets without it.
+Targets (issue 13): cold `--jobs 1` <= 0.5x the gltfpack loop, warm <= 1 s, ninja no-op <= 0.2 s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from tests.support.builds import asset_tree
+from tests.support.gltf_reference import compressed
+from tests.support.paths import CORPUS_DIR, REPO_ROOT
+
+NPM_DIR = REPO_ROOT / "build" / "npm"
+COOK = [sys.executable, "-m", "cooker.cli"]
+
+
+def _sources(work: Path, quick: bool) -> tuple[list[Path], str]:
+    manifest = CORPUS_DIR / "manifest.json"
+    if manifest.is_file():
+        entries = json.loads(manifest.read_text(encoding="utf-8"))
+        files = sorted(CORPUS_DIR / e["path"] for e in entries
+                       if not e["negative"] and not compressed(e))
+        return (files[:12] if quick else files), "corpus"
+    return asset_tree(work / "synthetic", 12 if quick else 60), "synthetic"
+
+
+def _timed(cmd: list[str], **kw: Any) -> tuple[float, subprocess.CompletedProcess[str]]:
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT, **kw)
+    return time.perf_counter() - t0, proc
+
+
+def _build(files: list[Path], out: Path, cache: Path, jobs: int) -> tuple[float, dict]:
+    report = out.with_suffix(".json")
+    seconds, proc = _timed([*COOK, "build", *map(str, files), "--out-dir", str(out),
+                            "--cache-dir", str(cache), "-j", str(jobs), "-q",
+                            "--report", str(report)])
+    if proc.returncode not in (0, 1):
+        raise RuntimeError(f"build failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return seconds, json.loads(report.read_text(encoding="utf-8"))["summary"]
+
+
+def _npm_tools() -> dict[str, Path]:
+    """gltfpack and gltf-transform from build/npm, installed there when absent."""
+    bins = {"gltfpack": NPM_DIR / "node_modules" / ".bin" / "gltfpack",
+            "gltf-transform": NPM_DIR / "node_modules" / ".bin" / "gltf-transform"}
+    if not all(p.exists() for p in bins.values()) and shutil.which("npm"):
+        subprocess.run(["npm", "install", "--prefix", str(NPM_DIR), "--no-audit", "--no-fund",
+                        "gltfpack", "@gltf-transform/cli"], capture_output=True, timeout=600)
+    return {name: p for name, p in bins.items() if p.exists()}
+
+
+def _loop(make_cmd: Any, files: list[Path], out: Path) -> dict[str, Any]:
+    """Wall time of one process per file; the files a tool refused are counted, not hidden."""
+    out.mkdir(parents=True, exist_ok=True)
+    failed = []
+    t0 = time.perf_counter()
+    for i, f in enumerate(files):
+        proc = subprocess.run(make_cmd(f, out / f"{i}_{f.stem}.glb"), capture_output=True,
+                              text=True, cwd=REPO_ROOT)
+        if proc.returncode != 0:
+            failed.append(f.name)
+    return {"seconds": round(time.perf_counter() - t0, 3), "failed": len(failed),
+            "failed_files": failed[:20]}
+
+
+def _ninja(files: list[Path], work: Path) -> dict[str, Any]:
+    ninja = Path(sys.executable).parent / "ninja"
+    exe = str(ninja) if ninja.is_file() else shutil.which("ninja")
+    if exe is None:
+        return {"error": "ninja not installed"}
+    folder = work / "ninja"
+    folder.mkdir()
+    _, proc = _timed([*COOK, "build", *map(str, files), "--out-dir", str(folder / "out"),
+                      "--cache-dir", str(work / "ninja-cache"), "--ninja",
+                      str(folder / "build.ninja"), "-q"])
+    if proc.returncode != 0:
+        return {"error": proc.stderr[-500:]}
+    cold, _ = _timed([exe, "-C", str(folder), "-k", "0"])
+    noop = min(_timed([exe, "-C", str(folder)])[0] for _ in range(5))
+    return {"cold_seconds": round(cold, 3), "noop_seconds": round(noop, 4)}
+
+
+def run(out_dir: Path, quick: bool) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
+        work = Path(tmp)
+        files, workload = _sources(work, quick)
+        cores = os.cpu_count() or 1
+        result: dict[str, Any] = {"workload": workload, "assets": len(files), "cores": cores}
+        scaling = {}
+        for jobs in sorted({1, 2, *range(4, cores + 1, 2)} | {cores}):
+            seconds, summary = _build(files, work / f"cold{jobs}", work / f"cache{jobs}", jobs)
+            scaling[jobs] = round(seconds, 3)
+            result.setdefault("built_ok", summary["ok"])
+            result.setdefault("build_failed", summary["failed"])
+        result["cold_build_seconds_by_jobs"] = scaling
+        warm = [_build(files, work / f"warm{i}", work / "cache2", 2) for i in range(3)]
+        result["warm_build_seconds"] = round(min(s for s, _ in warm), 3)
+        result["warm_cache_hits"] = warm[0][1]["cache_hits"]
+        result["ninja"] = _ninja(files, work)
+        result["cook_loop"] = _loop(lambda f, o: [*COOK, "cook", str(f), "-o",
+                                                  str(o.with_suffix(".hscene")), "-q",
+                                                  "--no-cache"], files, work / "cook-loop")
+        tools = _npm_tools()
+        if "gltfpack" in tools:
+            result["gltfpack_loop"] = _loop(lambda f, o: [str(tools["gltfpack"]), "-i", str(f),
+                                                          "-o", str(o), "-noq", "-gt"],
+                                            files, work / "gltfpack")
+        if "gltf-transform" in tools:
+            result["gltf_transform_tangents_loop"] = _loop(
+                lambda f, o: [str(tools["gltf-transform"]), "tangents", str(f), str(o)],
+                files, work / "gltf-transform")
+    _ratios(result)
+    (out_dir / "build.json").write_text(json.dumps(result, indent=2, sort_keys=True))
+    _chart(result, out_dir / "build.png")
+    return result
+
+
+def _ratios(r: dict[str, Any]) -> None:
+    cold1 = r["cold_build_seconds_by_jobs"][1]
+    ratios: dict[str, float] = {}
+    for key in ("gltfpack_loop", "gltf_transform_tangents_loop", "cook_loop"):
+        if key in r and r[key]["seconds"] > 0:
+            ratios[f"cold_jobs1_over_{key}"] = round(cold1 / r[key]["seconds"], 3)
+    if 2 in r["cold_build_seconds_by_jobs"]:
+        ratios["cold_jobs2_speedup"] = round(cold1 / r["cold_build_seconds_by_jobs"][2], 3)
+    r["ratios"] = ratios
+    r["targets"] = {
+        "cold_jobs1_le_half_gltfpack": (ratios["cold_jobs1_over_gltfpack_loop"] <= 0.5
+                                        if "cold_jobs1_over_gltfpack_loop" in ratios else None),
+        "warm_le_1s": r["warm_build_seconds"] <= 1.0,
+        "ninja_noop_le_0.2s": (r["ninja"]["noop_seconds"] <= 0.2
+                               if "noop_seconds" in r["ninja"] else None)}
+
+
+def _chart(r: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (bars, scale) = plt.subplots(1, 2, figsize=(12, 4.5))
+    rows = [("build cold -j1", r["cold_build_seconds_by_jobs"][1])]
+    if 2 in r["cold_build_seconds_by_jobs"]:
+        rows.append(("build cold -j2", r["cold_build_seconds_by_jobs"][2]))
+    rows.append(("build warm", r["warm_build_seconds"]))
+    if "noop_seconds" in r["ninja"]:
+        rows += [("ninja cold", r["ninja"]["cold_seconds"]),
+                 ("ninja no-op", r["ninja"]["noop_seconds"])]
+    for key, label in (("cook_loop", "cook per file"), ("gltfpack_loop", "gltfpack per file"),
+                       ("gltf_transform_tangents_loop", "gltf-transform per file")):
+        if key in r:
+            rows.append((label, r[key]["seconds"]))
+    bars.barh([n for n, _ in rows][::-1], [v for _, v in rows][::-1], color="tab:blue")
+    bars.set_xscale("log")
+    bars.set_xlabel("wall seconds (log)")
+    bars.set_title(f"{r['assets']} {r['workload']} assets")
+    for i, (_, v) in enumerate(rows[::-1]):
+        bars.text(v, i, f" {v:.3g} s", va="center", fontsize=8)
+    jobs = sorted(r["cold_build_seconds_by_jobs"])
+    scale.plot(jobs, [r["cold_build_seconds_by_jobs"][j] for j in jobs], "o-")
+    scale.set_xlabel("--jobs")
+    scale.set_ylabel("cold build wall seconds")
+    scale.set_title(f"scaling with --jobs ({r['cores']} cores)")
+    scale.set_xticks(jobs)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
