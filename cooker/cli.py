@@ -274,13 +274,16 @@ def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
                prefer: str) -> None:
     """Render SCENE (.hscene) to a PNG by tracing one ray per pixel on a Vulkan device."""
     from runtime.device import DeviceError
-    from runtime.render import render
+    from runtime.render import RenderError, render
 
     try:
         info = render(scene, output, width, height, mode, prefer)  # type: ignore[arg-type]
     except DeviceError as exc:
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
+    except RenderError as exc:  # a valid scene no float32 camera frames: the input's limit
+        click.echo(f"error: {exc}", err=True)
+        raise click.exceptions.Exit(EXIT_INVALID) from None
     click.echo(f"{output}: {width}x{height} {mode} on {info['device']}, "
                f"{100 * float(info['hit_fraction']):.1f}% of pixels hit")
 
