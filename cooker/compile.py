@@ -7,7 +7,9 @@ Why a stage: it is where the ray-tracing structure is decided, once, offline:
 * one mesh instance per (placement, triangle primitive), in traversal order, with its world AABB
   from the 8 transformed corners of the mesh's local AABB (float64, rounded outward to float32);
 * one BLAS group per glTF mesh whose geometries are its non-degenerate primitives, in primitive
-  order; groups with no geometry get no BLAS;
+  order; groups with no geometry get no BLAS; with a `Sharing` (`cooker.dedup`), a group served
+  by another group's BLAS has no geometry of its own and its placements become TLAS instances
+  of the serving group under placement @ the sharing transform;
 * geometry flags: OPAQUE for opaque materials, NO_DUPLICATE_ANY_HIT for MASK and BLEND;
 * one TLAS instance per unique (group, float32 world transform), compared bit-exactly, ordered
   along a Morton curve of their world-box centres (or in traversal order); flags FLIP_FACING for a
@@ -45,6 +47,16 @@ class CompileStats:
 
 
 @dataclass(frozen=True)
+class Sharing:
+    """Which group's BLAS draws each group: group g's local geometry is
+    `transform[g] @` group `canonical[g]`'s (identity for bit-identical content). A serving
+    group serves itself; chains are resolved by whoever builds this (`cooker.dedup`)."""
+
+    canonical: np.ndarray  # (G,) int64
+    transform: np.ndarray  # (G, 4, 4) float64, column vectors
+
+
+@dataclass(frozen=True)
 class CompiledTables:
     instances: np.ndarray
     groups: np.ndarray
@@ -53,13 +65,15 @@ class CompiledTables:
 
 
 def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placements,
-                  materials: np.ndarray, *, morton: bool) -> tuple[CompiledTables, CompileStats]:
+                  materials: np.ndarray, *, morton: bool, sharing: Sharing | None = None
+                  ) -> tuple[CompiledTables, CompileStats]:
     """Every table the runtime builds its acceleration structures from (see the module docstring).
 
     Why offline: the grouping, deduplication and ordering decided here are what lets the runtime
     build all BLAS in one batched call and the TLAS straight from the file's table.
     `meshes` is the MESH_DTYPE table (one row per triangle primitive, grouped per glTF mesh);
-    `mesh_base[m]` is glTF mesh m's first row (len = glTF meshes + 1).
+    `mesh_base[m]` is glTF mesh m's first row (len = glTF meshes + 1). `sharing` (None: every
+    group draws itself) moves geometry and TLAS instances to the serving groups.
     """
     stats = CompileStats()
     n_groups = mesh_base.shape[0] - 1
@@ -68,6 +82,9 @@ def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placeme
 
     # Groups and the geometry table in BLAS build order.
     live = (meshes["flags"] & fmt.MeshFlags.DEGENERATE) == 0
+    if sharing is not None:
+        serves = sharing.canonical == np.arange(n_groups)
+        live &= serves[meshes["group_id"].astype(np.int64)]
     geom_mesh = np.nonzero(live)[0]
     geometries = np.zeros(geom_mesh.shape[0], dtype=fmt.GEOMETRY_DTYPE)
     geometries["mesh_id"] = geom_mesh
@@ -106,7 +123,7 @@ def compile_scene(meshes: np.ndarray, mesh_base: np.ndarray, placements: Placeme
     stats.instances = int(instances.shape[0])
 
     tlas = _tlas_instances(placements, world32, groups, meshes, mesh_base, materials, morton,
-                           stats)
+                           stats, sharing)
     return CompiledTables(instances, groups, geometries, tlas), stats
 
 
@@ -172,8 +189,10 @@ def world_aabbs(local_min: np.ndarray, local_max: np.ndarray, transforms: np.nda
 
 def _tlas_instances(placements: Placements, world32: np.ndarray, groups: np.ndarray,
                     meshes: np.ndarray, mesh_base: np.ndarray, materials: np.ndarray,
-                    morton: bool, stats: CompileStats) -> np.ndarray:
+                    morton: bool, stats: CompileStats, sharing: Sharing | None) -> np.ndarray:
     group = placements.mesh
+    if sharing is not None:
+        group, world32 = _served(placements, world32, sharing)
     has_blas = groups["geometry_count"][group] > 0
     cand = np.nonzero(has_blas)[0]
     if cand.size == 0:
@@ -207,6 +226,23 @@ def _tlas_instances(placements: Placements, world32: np.ndarray, groups: np.ndar
     tlas["group_id"] = g
     stats.tlas_instances = int(tlas.shape[0])
     return tlas
+
+
+def _served(placements: Placements, world32: np.ndarray, sharing: Sharing
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Each placement's serving group and its float32 TLAS transform: placement @ the sharing
+    transform, computed in float64 where that transform is not the identity (elsewhere the
+    placement's own float32 matrix, bit for bit)."""
+    own = placements.mesh
+    moved = ~np.all(sharing.transform[own] == np.eye(4), axis=(1, 2))
+    world = world32.copy()
+    if np.any(moved):
+        with np.errstate(over="ignore"):
+            world[moved] = (placements.world[moved] @ sharing.transform[own[moved]]).astype(
+                np.float32)
+        if not np.all(np.isfinite(world[moved])):
+            raise SceneLimitError("a recovered instance's transform overflows float32")
+    return sharing.canonical[own], world
 
 
 def _group_local_boxes(meshes: np.ndarray, mesh_base: np.ndarray) -> tuple[np.ndarray,

@@ -27,6 +27,7 @@ from runtime.files import write_atomic
 from . import __version__
 from .accessors import AccessorReader
 from .compile import SceneLimitError, compile_scene, mesh_row, mesh_table
+from .dedup import ShareOptions, ShareStats, share_groups
 from .errors import Code
 from .fixups import FixupOptions, apply_fixups
 from .gltf_io import Document, Limits, load
@@ -50,12 +51,27 @@ class CookOptions:
     vertex: VertexOptions = field(default_factory=VertexOptions)
     fixups: FixupOptions = field(default_factory=FixupOptions)
     limits: Limits = field(default_factory=Limits)
+    share: ShareOptions = field(default_factory=ShareOptions)
     progress: bool = False  # a progress bar for slow optional stages (xatlas)
 
     def canonical(self) -> dict[str, Any]:
-        """The output-affecting options as plain JSON values (metadata and input hash)."""
-        return {"order": self.order, "tangents": self.vertex.tangents,
-                "tangent_method": self.vertex.tangent_method, **self.fixups.canonical()}
+        """The output-affecting options as plain JSON values (cache keys; `recorded` is what
+        the file's metadata and input hash hold)."""
+        out = {"order": self.order, "tangents": self.vertex.tangents,
+               "tangent_method": self.vertex.tangent_method, **self.fixups.canonical(),
+               **self.share.canonical()}
+        if not self.share.dedup:
+            out["dedup"] = False
+        return out
+
+    def recorded(self, deduplicated: bool) -> dict[str, Any]:
+        """The options a file records: dedup is named only where it merged groups, so a file
+        without bit-identical meshes is the same bytes with dedup on or off."""
+        out = self.canonical()
+        out.pop("dedup", None)
+        if deduplicated:
+            out["dedup"] = True
+        return out
 
 
 @dataclass
@@ -121,9 +137,12 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
                     else np.zeros(0, fmt.VERTEX_DTYPE))
         indices = (np.concatenate(parts.indices) if parts.indices
                    else np.zeros(0, fmt.INDEX_DTYPE)).astype(fmt.INDEX_DTYPE)
+        sharing, share_stats = share_groups(
+            meshes, len(parts.mesh_base) - 1, vertices, indices,
+            fallback_tangents(parts.vertex_stats.records), options.share)
         tables, cstats = compile_scene(meshes, np.asarray(parts.mesh_base, dtype=np.int64),
                                        placements, materials.table,
-                                       morton=options.order == "morton")
+                                       morton=options.order == "morton", sharing=sharing)
         boxes = tables.instances
         if not (np.isfinite(boxes["aabb_min"]).all() and np.isfinite(boxes["aabb_max"]).all()):
             # Finite float32 positions under a finite transform can still land past float32's
@@ -140,11 +159,13 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         "compile": dataclasses.asdict(cstats),
         "prepare": dataclasses.asdict(fixup_stats),  # the fix-ups' key in the file's metadata
         "materials": dataclasses.asdict(material_stats),
+        **share_record(share_stats, options.share),
     }
+    deduplicated = share_stats.dedup_groups_merged > 0
     metadata = {
         "source": doc.name,
         "cooker": {"name": "himalaya-cook", "version": __version__},
-        "options": options.canonical(),
+        "options": options.recorded(deduplicated),
         "stats": stats,
         "primitives": parts.vertex_stats.records,
         "warnings": warnings,
@@ -159,7 +180,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
     flags = int(fmt.HeaderFlags.MORTON_ORDER) if options.order == "morton" else 0
     with timer.stage("write"):
         data = build_scene_bytes(section_tables, flags=flags,
-                                 input_hash=input_hash(doc, options))
+                                 input_hash=input_hash(doc, options, deduplicated))
         if output_path is not None:
             write_atomic(output_path, data)
     return data, CookReport(source=str(input_path), file_bytes=len(data), stats=stats,
@@ -175,8 +196,22 @@ def _coded_limits(doc: Document) -> Iterator[None]:
         raise doc.error(Code.LIMIT, "", str(exc)) from None
 
 
-def input_hash(doc: Document, options: CookOptions) -> bytes:
-    """SHA-256 over every input byte (the glTF/GLB and each buffer) and the options.
+def fallback_tangents(records: list[dict[str, Any]]) -> np.ndarray:
+    """(mesh rows,) bool: the mesh's tangents are the fallback basis, which no normal map
+    reads and which instance recovery therefore does not compare."""
+    return np.array([r.get("tangents") == "fallback" for r in records], dtype=bool)
+
+
+def share_record(stats: ShareStats, options: ShareOptions) -> dict[str, Any]:
+    """The metadata's "share" stats where sharing changed or may change the output (absent
+    otherwise, so a file without duplicates keeps its bytes)."""
+    if stats.dedup_groups_merged or options.recover is not None:
+        return {"share": dataclasses.asdict(stats)}
+    return {}
+
+
+def input_hash(doc: Document, options: CookOptions, deduplicated: bool = False) -> bytes:
+    """SHA-256 over every input byte (the glTF/GLB and each buffer) and the recorded options.
 
     Each byte is hashed once: a GLB's BIN chunk and data-URI buffers are already part of
     ``source_bytes``, so only buffers read from their own files are added.
@@ -187,7 +222,7 @@ def input_hash(doc: Document, options: CookOptions) -> bytes:
     for part in (doc.source_bytes, *external):
         h.update(len(part).to_bytes(8, "little"))
         h.update(part)
-    h.update(json.dumps(options.canonical(), sort_keys=True).encode())
+    h.update(json.dumps(options.recorded(deduplicated), sort_keys=True).encode())
     return h.digest()
 
 

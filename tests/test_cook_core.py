@@ -14,6 +14,7 @@ import pytest
 import runtime
 from cooker import cli
 from cooker.cook import CookOptions, cook
+from cooker.dedup import ShareOptions
 from cooker.errors import Code, CookError
 from runtime import format as fmt
 from tests.support.gltf import GltfBuilder
@@ -318,7 +319,8 @@ def test_tlas_dedup_keeps_first_occurrences_in_traversal_order(tmp_path: Path) -
     order = rng.integers(0, 40, 2000)
     for m in order:
         b.node(mesh=int(m))
-    s = _cook(tmp_path, b, order="source")
+    # Content dedup off: the 40 meshes are bit-identical and would share one group.
+    s = _cook(tmp_path, b, order="source", share=ShareOptions(dedup=False))
     _, first = np.unique(order, return_index=True)
     assert s.tlas_instances["group_id"].tolist() == order[np.sort(first)].tolist()
     assert s.metadata["stats"]["compile"]["tlas_duplicates_dropped"] == 2000 - 40

@@ -184,18 +184,31 @@ def check_world_bounds(c: Cooked) -> None:
         assert (row["aabb_min"] <= lo + slack).all() and (row["aabb_max"] >= hi - slack).all(), i
 
 
+def _serving_groups(scene: runtime.Scene) -> dict[int, int]:
+    """Group -> the first group with the same live meshes byte for byte (content dedup), for
+    every group with triangles; a plain dictionary of bytes, independent of the cooker's."""
+    content: dict[int, list[bytes]] = {}
+    for k, row in enumerate(scene.meshes):
+        if not row["flags"] & fmt.MeshFlags.DEGENERATE:
+            content.setdefault(int(row["group_id"]), []).append(
+                scene.mesh_vertices(k).tobytes() + scene.mesh_indices(k).tobytes()
+                + int(row["material_id"]).to_bytes(4, "little"))
+    first: dict[tuple[bytes, ...], int] = {}
+    return {g: first.setdefault(tuple(parts), g) for g, parts in sorted(content.items())}
+
+
 def check_tlas(c: Cooked) -> None:
-    """One TLAS instance per unique (group with geometry, world matrix); mirrored ones flip."""
+    """One TLAS instance per unique (serving group, world matrix); mirrored ones flip."""
     check_cooks(c)
     scene = c.scene
-    live = scene.groups["geometry_count"] > 0
+    serving = _serving_groups(scene)
     placements = {}
     for n, world, _ in ref.traverse(c.doc):
         m = c.doc.gltf["nodes"][n].get("mesh")
-        if m is None or not live[m]:
+        if m is None or m not in serving:
             continue
         for w in ref.instance_copies(c.doc, n, world):
-            placements.setdefault((m, w.astype(np.float32).tobytes()), w)
+            placements.setdefault((serving[m], w.astype(np.float32).tobytes()), w)
     tlas = scene.tlas_instances
     assert len(tlas) == len(placements)
     groups = sorted(int(g) for g in tlas["group_id"])
