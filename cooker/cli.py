@@ -14,10 +14,11 @@ from typing import Any
 import click
 
 import runtime
+from runtime.files import FileId, OutputError, check_output, identities, write_output
 
 from . import __version__
 from .build_cli import build_cmd, cache_group, cached_cook
-from .errors import CookError
+from .errors import CookError, output_error
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
 # Start-up: every command imports what it needs when it runs (numpy, the cooker's stages, the
@@ -236,28 +237,47 @@ def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
     from .validate import (
         RENDERERS,
         ConfigError,
+        collect_files,
         exit_code,
         load_config,
         make_config,
-        validate_paths,
+        validate_file,
     )
 
     try:
         values = load_config(config_path) if config_path is not None else None
         config = make_config(values, fail_on=fail_on, ignore=ignore, max_elements=max_elements)
-        reports = validate_paths(list(paths), config)
+        found = collect_files(list(paths))
     except ConfigError as exc:
         raise click.UsageError(str(exc)) from None
-    if not reports:
+    if not found:
         raise click.UsageError("no .gltf, .glb or .hscene files found under the given paths")
+    # The report never replaces what the run reads: checked before the run against the files
+    # and the config, and at the write against the buffers the sources turned out to read too.
+    protect = identities([*found, *([config_path] if config_path is not None else [])])
+    if output is not None:
+        _report_output(output, protect)
+    reports = [validate_file(p, config) for p in found]
     text = RENDERERS[fmt_name](reports, config.fail_on)
     if output is not None:
-        output.write_text(text + "\n", encoding="utf-8")
+        protect.update(i for r in reports for i in r.inputs)
+        _report_output(output, protect, (text + "\n").encode("utf-8", "backslashreplace"))
     else:
         click.echo(text)
     code = exit_code(reports, config.fail_on)
     if code:
         raise click.exceptions.Exit(code)
+
+
+def _report_output(output: Path, protect: set[FileId], data: bytes | None = None) -> None:
+    """Check (`data` None) or write validate's `-o` file, as a coded error when it cannot be."""
+    try:
+        if data is None:
+            check_output(output, protect)
+        else:
+            write_output(output, data, protect=protect)
+    except OutputError as exc:
+        raise output_error(str(output), exc) from None
 
 
 @cli.command("render")
@@ -281,6 +301,8 @@ def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
     except DeviceError as exc:
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
+    except OutputError as exc:  # the PNG: a bad path, a full disk, or the scene itself
+        raise output_error(str(output), exc) from None
     except RenderError as exc:  # a valid scene no float32 camera frames: the input's limit
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INVALID) from None
@@ -294,6 +316,10 @@ def main(argv: list[str] | None = None) -> int:
         rv = cli.main(args=argv, prog_name="himalaya-cook", standalone_mode=False)
     except CookError as exc:
         click.echo(f"error: {exc}", err=True)
+        return EXIT_INVALID
+    except OutputError as exc:  # an output any command writes (a cache copy included)
+        click.echo(f"error: {_printable(str(output_error(str(exc.filename or ''), exc)))}",
+                   err=True)
         return EXIT_INVALID
     except runtime.SceneFormatError as exc:  # a user's .hscene (inspect, render) is malformed
         click.echo(f"error: {_printable(exc.path)}: {exc.code.value}: {exc.reason}", err=True)

@@ -22,13 +22,13 @@ import numpy as np
 
 from runtime import format as fmt
 from runtime.container import build_scene_bytes, encode_metadata
-from runtime.files import write_atomic
+from runtime.files import check_output, write_output
 
 from . import __version__
 from .accessors import AccessorReader
 from .compile import SceneLimitError, compile_scene, mesh_row, mesh_table
 from .dedup import ShareOptions, ShareStats, share_groups
-from .errors import Code
+from .errors import Code, output_error
 from .fixups import FixupOptions, apply_fixups
 from .gltf_io import Document, Limits, load
 from .ingest import SourcePrimitive, ingest
@@ -109,13 +109,17 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
          options: CookOptions | None = None) -> tuple[bytes, CookReport]:
     """Cook `input_path`; write atomically to `output_path` when given; return (bytes, report).
 
-    Raises `CookError` on invalid input before anything is written.
+    Raises `CookError` on invalid input before anything is written, and for an output that
+    cannot take the file (E_IO) or is one of the files the cook read (E_OUTPUT_IS_INPUT), the
+    latter two checked right after loading, before the work.
     """
     options = options or CookOptions()
     timer = _Timer()
     warnings: list[str] = []
     with timer.stage("load"):
         doc = load(input_path, options.limits)
+        if output_path is not None:
+            _check_output(output_path, doc)
         reader = AccessorReader(doc)
     with timer.stage("ingest"):
         source_meshes, ingest_stats = ingest(
@@ -182,9 +186,20 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         data = build_scene_bytes(section_tables, flags=flags,
                                  input_hash=input_hash(doc, options, deduplicated))
         if output_path is not None:
-            write_atomic(output_path, data)
+            try:
+                write_output(output_path, data, protect=doc.inputs)
+            except OSError as exc:
+                raise output_error(os.fspath(output_path), exc) from None
     return data, CookReport(source=str(input_path), file_bytes=len(data), stats=stats,
                             timings=timer.timings, warnings=warnings)
+
+
+def _check_output(output_path: str | os.PathLike[str], doc: Document) -> None:
+    """Refuse an unusable output before the work: the source, a buffer, a directory, ..."""
+    try:
+        check_output(output_path, doc.inputs)
+    except OSError as exc:
+        raise output_error(os.fspath(output_path), exc) from None
 
 
 @contextmanager

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import enum
 
+from runtime.files import OutputIsInput, reason
+
 
 class Code(str, enum.Enum):
     """Stable error codes of the cooker."""
 
-    IO_ERROR = "E_IO"  # a file could not be read
+    IO_ERROR = "E_IO"  # a file could not be read, or an output could not be written
     JSON_INVALID = "E_JSON"  # not UTF-8 JSON, or not a glTF object
     GLB_INVALID = "E_GLB"  # bad GLB header or chunk layout
     ASSET_VERSION = "E_VERSION"  # asset.version is not 2.x
@@ -29,6 +31,7 @@ class Code(str, enum.Enum):
     NODE_GRAPH = "E_NODE_GRAPH"  # node cycle, or a node with several parents
     UNSUPPORTED_EXTENSION = "E_UNSUPPORTED_EXTENSION"  # extensionsRequired names one we lack
     LIMIT = "E_LIMIT"  # a declared size exceeds the configured limit
+    OUTPUT_IS_INPUT = "E_OUTPUT_IS_INPUT"  # the output names a file the run reads
 
 
 class CookError(Exception):
@@ -44,3 +47,11 @@ class CookError(Exception):
     def to_dict(self) -> dict[str, str]:
         return {"code": self.code.value, "file": self.file, "pointer": self.pointer or "/",
                 "reason": self.reason}
+
+
+def output_error(path: str, exc: OSError) -> CookError:
+    """An output that cannot be written, as a coded error: the file is the output, there is no
+    glTF object, and the reason is the system's (E_OUTPUT_IS_INPUT for one of the run's own
+    inputs, E_IO for everything else: a missing or read-only folder, a full disk, a directory)."""
+    code = Code.OUTPUT_IS_INPUT if isinstance(exc, OutputIsInput) else Code.IO_ERROR
+    return CookError(code, path, "", f"cannot write the output: {reason(exc)}")

@@ -109,6 +109,9 @@ class Findings:
         self.file = file
         self.max_locations = max_locations
         self._by_key: dict[tuple[str, str], Finding] = {}
+        self.inputs: list[tuple[int, int]] = []
+        """(st_dev, st_ino) of the files read for these findings (an asset and its buffers): a
+        report written with `-o` must not replace one."""
 
     def add(self, code: str, pointer: str, message: str, *, count: int | None = None,
             locations: list[str] | tuple[str, ...] = ()) -> None:

@@ -25,6 +25,7 @@ Invariants of `unwrap_group` (tested in tests/test_uv_atlas.py):
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -41,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import xatlas
 
-from runtime.files import write_atomic
+from runtime.files import OutputError, write_atomic
 
 from .mesh_input import check_mesh
 
@@ -400,7 +401,10 @@ def _consistent(r: UnwrapResult, prim: Primitive) -> bool:
 
 
 def _cache_store(path: pathlib.Path, results: list[UnwrapResult], stats: AtlasStats) -> None:
-    """Write one cache entry atomically: a reader (another cook) never sees a torn file."""
+    """Write one cache entry atomically: a reader (another cook) never sees a torn file.
+
+    A cache folder that cannot take it (read-only, full, a file in its place) costs only the
+    next cook's time, so that failure does not fail this cook: the entry is simply not kept."""
     arrays = {"stats": np.frombuffer(json.dumps(stats.to_dict()).encode(), dtype=np.uint8)}
     for k, r in enumerate(results):
         arrays.update(
@@ -408,7 +412,8 @@ def _cache_store(path: pathlib.Path, results: list[UnwrapResult], stats: AtlasSt
         )
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
-    write_atomic(path, buffer.getbuffer())
+    with contextlib.suppress(OutputError):
+        write_atomic(path, buffer.getbuffer())
 
 
 def _stderr_progress(done: int, total: int) -> None:

@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 
 from .device import Device
-from .files import write_output
+from .files import FileId, check_output, identities, write_output
 from .scene import Scene
 from .scene import open as open_scene
 
@@ -177,10 +177,11 @@ def png_chunks(width: int, height: int, row_blocks: Iterable[np.ndarray]) -> Ite
     yield chunk(b"IDAT", stream.flush()) + chunk(b"IEND", b"")
 
 
-def write_png(path: str | os.PathLike[str], image: np.ndarray) -> None:
-    """An (H, W, 3) uint8 image as a PNG."""
+def write_png(path: str | os.PathLike[str], image: np.ndarray, *,
+              protect: frozenset[FileId] = frozenset()) -> None:
+    """An (H, W, 3) uint8 image as a PNG; never over a file in `protect` (the scene it shows)."""
     h, w, _ = image.shape
-    write_output(path, png_chunks(w, h, [image]))
+    write_output(path, png_chunks(w, h, [image]), protect=protect)
 
 
 def tile_rows(width: int) -> int:
@@ -198,16 +199,18 @@ def render(scene_path: str | os.PathLike[str], out_png: str | os.PathLike[str],
     written (atomically), so memory is bounded by a tile, not by the picture."""
     if width < 1 or height < 1:
         raise ValueError("width and height must be positive")
+    protect = frozenset(identities([scene_path]))
+    check_output(out_png, protect)  # an unusable output fails before the device work, not after
     scene = open_scene(Path(scene_path))
     try:
         camera = fit_camera(*scene_bounds(scene), width, height, where=scene_path)
-        return _render(scene, camera, out_png, mode, prefer)
+        return _render(scene, camera, out_png, mode, prefer, protect)
     finally:
         scene.close()
 
 
 def _render(scene: Scene, camera: Camera, out_png: str | os.PathLike[str], mode: Mode,
-            prefer: str) -> dict[str, object]:
+            prefer: str, protect: frozenset[FileId]) -> dict[str, object]:
     """The device part of `render`: the trace of each tile runs while the PNG is written, so
     the output's temporary file is open for as long as the device works (and is removed if
     it fails)."""
@@ -226,7 +229,7 @@ def _render(scene: Scene, camera: Camera, out_png: str | os.PathLike[str], mode:
                 hit_count += int(np.count_nonzero(hits["hit"]))
                 yield shade(hits, directions, mode).reshape(end - first, width, 3)
 
-        write_output(out_png, png_chunks(width, height, blocks()))
+        write_output(out_png, png_chunks(width, height, blocks()), protect=protect)
         stats = dict(gpu.stats)
         device_name = device.name
     return {"device": device_name, "width": width, "height": height, "mode": mode,

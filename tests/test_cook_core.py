@@ -83,8 +83,9 @@ def test_a_failed_write_leaves_the_previous_output_and_no_temp_file(tmp_path: Pa
         raise OSError("injected rename failure")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match="injected"):
+    with pytest.raises(CookError, match="injected") as exc:  # a coded error, not a traceback
         cook(src, out)
+    assert exc.value.code == Code.IO_ERROR
     assert out.read_bytes() == b"previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.bin", "in.gltf", "out.hscene"]
 

@@ -49,7 +49,7 @@ def validate_file(path: str | os.PathLike[str], config: ValidateConfig | None = 
     out = validate_scene(path, config) if scene else validate_source(path, config)
     findings = [f for f in out.items() if f.code not in config.ignore]
     return FileReport(str(path), "scene" if scene else "source", findings,
-                      time.perf_counter() - t0)
+                      time.perf_counter() - t0, tuple(out.inputs))
 
 
 def validate_paths(paths: list[str | os.PathLike[str]], config: ValidateConfig | None = None

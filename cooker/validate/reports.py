@@ -26,6 +26,8 @@ class FileReport:
     kind: str  # "source" or "scene"
     findings: list[Finding]
     seconds: float
+    inputs: tuple[tuple[int, int], ...] = ()
+    """(st_dev, st_ino) of every file read to validate it (`Findings.inputs`)."""
 
     def failing(self, fail_on: Severity) -> list[Finding]:
         return [f for f in self.findings if f.severity >= fail_on]

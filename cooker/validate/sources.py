@@ -62,6 +62,7 @@ def validate_source(path: Path, config: ValidateConfig) -> Findings:
     except CookError as exc:
         out.add_error(exc)
         return out
+    out.inputs = doc.inputs
     try:
         _validate_document(doc, out)
     except CookError as exc:
