@@ -1,10 +1,21 @@
-"""MikkTSpace per-corner tangent frames: Morten Mikkelsen's reference algorithm, vectorized.
+"""MikkTSpace per-corner tangent frames: Morten Mikkelsen's reference algorithm, compiled.
 
 Why exactly this: the renderer's normal maps were baked in MikkTSpace, and a normal map decodes
 correctly only with the very tangent frame its baker used. So this module re-derives the
 reference implementation (mikktspace.c, default angular threshold 180 degrees, i.e.
-``fThresCos = cos(pi) = -1``) step by step, on triangles, as whole-array numpy/scipy passes. It
-was written from reading the reference; no code was copied.
+``fThresCos = cos(pi) = -1``) step by step, on triangles. It was written from reading the
+reference; no code was copied.
+
+Why compiled: the reference's structure (per triangle, then vertex grouping, then per-group
+accumulation) is loops over small, data-dependent neighbourhoods, which whole-array numpy can
+only reach through sorts and scatters. The kernels below are those loops, compiled by numba
+(``cache=True``: a new process loads them from ``__pycache__`` beside this file, or from
+``NUMBA_CACHE_DIR``, instead of compiling again; where no cache location is writable they are
+compiled once per process). numba is imported with this module, and this module only by the
+stage that generates tangents, so a cook that generates none, and the CLI's start-up, never
+load it. Better data structures than the reference's on the same algorithm: a hash weld
+instead of its quicksort weld, edge pairing within each vertex's own short list of edges,
+union-find over arrays instead of linked lists.
 
 Input/output (arrays in, arrays out, no hidden state):
     positions, normals (C, 3) float32 and uvs (C, 2) float32 for C = 3 * T *unwelded* corners,
@@ -38,15 +49,21 @@ Work the reference does that this module provably skips (tests/test_mikktspace_i
 checks each against the plain computation): step 6's pairwise test runs only on groups not
 shown safe by a per-group bound (at the default threshold, a group whose members span no
 component from -0.5 to 0.5 cannot hold an antiparallel pair), so a smooth mesh evaluates almost
-no pairs; a group's sum is computed once and serves every corner with no exclusion; stable sorts
-of bounded keys are plain sorts of (key, position) packed in 64 bits; elementwise passes run on
-cache-sized blocks; vectors are stored component-first (3, N).
+no pairs; a group's sum is computed once and serves every corner with no exclusion, and a
+corner with exclusions gets that sum minus the excluded members' terms.
+
+Summation order: a group's sum runs in float64 over its members in corner order, in the order
+numpy's ``add.reduceat`` adds (the first term, plus the pairwise sum of the rest, see
+`_pairwise`), and an excluded corner's sum is the group's minus its excluded terms added in
+corner order. That is the order this module's earlier whole-array implementation used, so its
+cooked output is reproduced byte for byte; the reference itself sums in float32, which no
+implementation that gives it float64 sums reproduces exactly (the oracle bounds hold either way).
 
 Invariants: output ``tangent`` rows are unit length where ``valid`` and are projected onto
 the plane of that corner's normal; rows where ``valid`` is False carry the reference's default
 (1, 0, 0) with orient False, i.e. "MikkTSpace produced nothing here" (the caller substitutes
-its fallback). No Python loop runs per triangle or corner; the only loop (step 5 with GWA
-triangles) runs per group adjacent to a GWA triangle.
+its fallback). No Python loop runs per triangle or corner; the only Python loop (step 5 with
+GWA triangles) runs per group adjacent to a GWA triangle.
 
 Known deviation: the reference's edge sort leaves its last run of equal minimum vertex index
 unsorted by the second index (a loop-bound quirk), which can in rare meshes miss a neighbour
@@ -56,19 +73,41 @@ in tests/test_tangent_oracle.py.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-
-from .group_rows import group_rows
 
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 DEFAULT_ANGULAR_THRESHOLD_DEG = 180.0
-_PAIR_CHUNK = 1 << 22  # sub-group pair evaluations per chunk (bounds temporary memory)
-_BUCKET_MAX = 24  # groups up to this size are evaluated as dense (k, k) blocks
-_BLOCK_TRIS = 1 << 14  # elementwise passes run on blocks of this many triangles (cache-sized)
+_ANTIPODAL_THR = -0.999  # thresholds at or below this cosine allow the per-group bound
+_F0 = np.float32(0.0)
+_F1 = np.float32(1.0)
+_SHORT = np.float32(1.002)  # the per-group bound's length limit (see _antipodal_free)
+_HALF = np.float32(0.5)
+_SIGN_BIT = np.uint32(0x80000000)
+_ABS_MASK = np.uint32(0x7FFFFFFF)
+_INF_BITS = np.uint32(0x7F800000)
+_HASH_SEED = np.uint64(0xCBF29CE484222325)
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)  # 2^64 / golden ratio: spreads every input bit
+_HASH_SHIFT = np.uint64(29)
+_RECENT_LOG2 = 14  # slots of the weld's table of recent vertices (128 KiB)
+_SMALL_SORT = 32  # edge lists up to this length are insertion-sorted in place
+_PW_BLOCK = 128  # numpy's pairwise-summation block (PW_BLOCKSIZE)
+
+
+def _jit(fn: Callable) -> Callable:
+    """``numba.njit`` with its on-disk cache, or without one where none can be written.
+
+    numba refuses ``cache=True`` at decoration (RuntimeError) when neither the folder beside
+    the source, ``NUMBA_CACHE_DIR`` nor the user's cache folder is writable: a read-only
+    install then compiles once per process instead of failing.
+    """
+    try:
+        return numba.njit(cache=True)(fn)
+    except RuntimeError:
+        return numba.njit(cache=False)(fn)
 
 
 @dataclass(frozen=True)
@@ -91,138 +130,404 @@ def _thres_cos(angular_threshold_deg: float) -> np.float32:
     return np.float32(np.cos(np.float64(rad)))
 
 
-def weld_ids(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """(C,) int64 vertex id per corner: equal iff position, normal and uv compare equal as floats.
+def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
+             angular_threshold_deg: float = DEFAULT_ANGULAR_THRESHOLD_DEG) -> MikkResult:
+    """Reference MikkTSpace frames for unwelded triangle corners (see the module docstring)."""
+    p = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
+    nrm = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
+    uv = np.ascontiguousarray(uvs, dtype=np.float32).reshape(-1, 2)
+    c = p.shape[0]
+    if c % 3 or nrm.shape[0] != c or uv.shape[0] != c:
+        raise ValueError("positions, normals, uvs must have the same 3*T rows")
+    thr = _thres_cos(angular_threshold_deg)
 
-    The reference's rule, on the exact bytes that `cooker.group_rows` compares: adding +0.0
-    maps -0.0 to +0.0 so the two are one value, and a corner with any NaN is never equal to
-    another (it gets an id of its own, past the others).
+    ids = _weld(p, nrm, uv)  # step 1
+    deg = _degenerate(p)  # step 2
+    os_n, ot_n, orient_t, gwa_t = _triangle_frames(p, uv, deg)  # step 3
+    lu, lv = _pair_edges(ids, deg)  # step 4: links between corners of one welded vertex
+    root = _components(lu, lv, orient_t, gwa_t, deg)  # step 5 without GWA triangles
+    group, group_orient, ordered = _groups(root, orient_t, gwa_t, deg, lu, lv)
+    # Step 6: projected per-corner derivatives and angle weights, then sub-group sums.
+    proj_os, proj_ot, cos = _corner_terms(os_n, ot_n, p, nrm)
+    # arccos in numpy, as before compilation: libm and numpy's own arccos may differ in the
+    # last bit, and the weight's float64 bits reach the output.
+    angle = np.arccos(cos.astype(np.float64)).astype(np.float32)
+    tangent, valid, orient, n_groups, split = _accumulate(
+        group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, thr <= _ANTIPODAL_THR)
+    _copy_degenerate(ids, deg, tangent, orient, valid)
+    return MikkResult(tangent=tangent, orient=orient, valid=valid,
+                      degenerate_triangles=int(deg.sum()),
+                      group_with_any_triangles=int(gwa_t.sum()), groups=int(n_groups),
+                      ordered_groups=int(ordered), split_corners=int(split))
+
+
+def _groups(root: np.ndarray, orient_t: np.ndarray, gwa_t: np.ndarray, deg: np.ndarray,
+            lu: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Step 5: (group (C,) with -1 unassigned, each group id's orientation, groups replayed).
+
+    Without GWA triangles a group is a base component, named by its smallest corner. With
+    them, the base components are numbered compactly in creation order (their smallest
+    corner) and `_replay_gwa_groups` merges them with the GWA corners as the reference does.
     """
-    c = positions.shape[0]
-    key = np.empty((c, 8), dtype=np.float32)
-    key[:, 0:3] = positions
-    key[:, 3:6] = normals
-    key[:, 6:8] = uvs
-    key += np.float32(0.0)
-    ids = group_rows(key)[1]
-    # Any NaN among a row's 8 floats: the row's 8 isnan bytes read as one u64 are non-zero.
-    nan = np.isnan(key).view(np.uint64).reshape(-1) != 0
-    if nan.any():
-        ids[nan] = ids.max(initial=-1) + 1 + np.arange(int(nan.sum()))
+    c = root.size
+    orient_c = np.repeat(orient_t, 3)
+    gwa_c = np.repeat(gwa_t, 3)
+    seeded = root >= 0
+    if not gwa_c.any():
+        return root, orient_c, 0
+    comp_seed = np.flatnonzero(root == np.arange(c))  # smallest corner of each component
+    n_comp = comp_seed.size
+    if n_comp == 0:
+        return root, orient_c, 0
+    relabel = np.full(c, -1, dtype=np.int64)
+    relabel[comp_seed] = np.arange(n_comp)
+    comp = np.full(c, -1, dtype=np.int64)
+    comp[seeded] = relabel[root[seeded]]
+    comp_orient = orient_c[comp_seed]
+    comp_group, gwa_group, ordered = _replay_gwa_groups(
+        comp, n_comp, comp_orient, comp_seed, gwa_c & ~np.repeat(deg, 3), lu, lv)
+    group = np.full(c, -1, dtype=np.int64)
+    group[seeded] = comp_group[comp[seeded]]
+    group[gwa_c] = gwa_group[gwa_c]
+    return group, comp_orient, ordered
+
+
+# ---- Step 1: weld --------------------------------------------------------------------------
+
+
+@_jit
+def _key(pb, nb, ub, i, k):
+    """Word k of corner i's weld key: the bits of its k-th float (position, normal, uv), with
+    -0.0 folded into +0.0."""
+    if k < 3:
+        b = pb[i, k]
+    elif k < 6:
+        b = nb[i, k - 3]
+    else:
+        b = ub[i, k - 6]
+    return np.uint32(0) if b == _SIGN_BIT else b
+
+
+@_jit
+def _mix(h, b):
+    h = (h ^ np.uint64(b)) * _HASH_MUL
+    return h ^ (h >> _HASH_SHIFT)
+
+
+@_jit
+def _hash_key(pb, nb, ub, i):
+    """(hash, has NaN) of corner i's weld key."""
+    h = _HASH_SEED
+    nan = False
+    for k in range(8):
+        b = _key(pb, nb, ub, i, k)
+        nan |= (b & _ABS_MASK) > _INF_BITS
+        h = _mix(h, b)
+    return h, nan
+
+
+@_jit
+def _hash_words(words):
+    """The hash of a stored key (the same as `_hash_key` of the corner it came from)."""
+    h = _HASH_SEED
+    for k in range(8):
+        h = _mix(h, words[k])
+    return h
+
+
+@_jit
+def _same_key(vkey, u, pb, nb, ub, i):
+    """Vertex u's stored key equals corner i's."""
+    for k in range(8):
+        if vkey[u, k] != _key(pb, nb, ub, i, k):
+            return False
+    return True
+
+
+@_jit
+def _probe(table, log2, h):
+    """First slot of hash h in a table of 2^log2 slots (its high bits are the best mixed)."""
+    return np.int64(h >> np.uint64(64 - log2))
+
+
+def _weld(p: np.ndarray, n: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(C,) int64 vertex id per corner: equal iff position, normal and uv compare equal.
+
+    The reference's float compare, on bits: -0.0 is folded into +0.0 (so the two are one
+    value), and a corner with any NaN is never equal to another (it gets an id of its own,
+    past the others). Ids count from 0 in order of first appearance.
+    """
+    return _weld_bits(p.view(np.uint32), n.view(np.uint32), uv.view(np.uint32))
+
+
+@_jit
+def _lookup(table, mask, s, h, pb, nb, ub, vkey, i):
+    """(vertex id of corner i's key or -1, the slot where the probe stopped), probing from
+    slot s of a table of `_weld_bits`' layout."""
+    high = np.uint64(0xFFFFFFFF00000000)
+    while table[s] != 0:
+        e = table[s]
+        if (e & high) == (h & high):
+            u = np.int64(e & ~high) - 1
+            if _same_key(vkey, u, pb, nb, ub, i):
+                return u, s
+        s = (s + 1) & mask
+    return -1, s
+
+
+@_jit
+def _weld_bits(pb, nb, ub):
+    """`_weld` on the floats' bits: an open-addressing table (linear probing) whose slots hold
+    a vertex's hash in the high 32 bits and its id + 1 in the low 32 (0: empty), so a probe
+    reads one word; kept at most half full (doubled past that).
+
+    The whole table is too large for the cache, and each probe there is a cache miss. But a
+    mesh's corners of one vertex usually lie near each other in corner order, so a small
+    direct-mapped table of recently seen vertices (`_RECENT_LOG2` slots, indexed by the
+    hash's low bits) answers most look-ups first; only its misses probe the whole table.
+    """
+    c = pb.shape[0]
+    ids = np.empty(c, np.int64)
+    vkey = np.empty((c, 8), np.uint32)  # per vertex id: its key (pages touched as filled)
+    log2 = 10
+    while (2 << log2) < c:
+        log2 += 1
+    table = np.zeros(1 << log2, np.uint64)
+    recent = np.zeros(1 << _RECENT_LOG2, np.uint64)
+    recent_mask = np.uint64(recent.size - 1)
+    high = np.uint64(0xFFFFFFFF00000000)
+    n_v = 0
+    nan_rows = 0
+    for i in range(c):
+        h, nan = _hash_key(pb, nb, ub, i)
+        if nan:
+            ids[i] = -1
+            nan_rows += 1
+            continue
+        r = np.int64(h & recent_mask)
+        e = recent[r]
+        if e != 0 and (e & high) == (h & high):
+            u = np.int64(e & ~high) - 1
+            if _same_key(vkey, u, pb, nb, ub, i):
+                ids[i] = u
+                continue
+        u, s = _lookup(table, table.size - 1, _probe(table, log2, h), h, pb, nb, ub, vkey, i)
+        if u < 0:
+            u = n_v
+            for k in range(8):
+                vkey[u, k] = _key(pb, nb, ub, i, k)
+            table[s] = (h & high) | np.uint64(u + 1)
+            n_v += 1
+            if 2 * n_v > table.size:
+                log2 += 1
+                table = _rehash(vkey, n_v, log2)
+        recent[r] = (h & high) | np.uint64(u + 1)
+        ids[i] = u
+    if nan_rows:
+        for i in range(c):
+            if ids[i] < 0:
+                ids[i] = n_v
+                n_v += 1
     return ids
 
 
-def stable_argsort(keys: np.ndarray, bound: int) -> np.ndarray:
-    """``np.argsort(keys, kind="stable")`` for int64 keys in [0, bound).
+@_jit
+def _rehash(vkey, n_v, log2):
+    """A table of 2^log2 slots holding vertices 0 .. n_v - 1 (hashes recomputed)."""
+    table = np.zeros(1 << log2, np.uint64)
+    high = np.uint64(0xFFFFFFFF00000000)
+    mask = table.size - 1
+    for u in range(n_v):
+        h = _hash_words(vkey[u])
+        s = _probe(table, log2, h)
+        while table[s] != 0:
+            s = (s + 1) & mask
+        table[s] = (h & high) | np.uint64(u + 1)
+    return table
 
-    When (key, position) packs into 63 bits, one plain sort of the packed values gives the
-    same order (positions break ties in order) at a fraction of the cost of a stable argsort.
+
+# ---- Steps 2 and 3: per triangle -----------------------------------------------------------
+
+
+@_jit
+def _degenerate(p):
+    """(T,) bool: two corners of the triangle have equal positions (float compare)."""
+    t_count = p.shape[0] // 3
+    deg = np.zeros(t_count, np.bool_)
+    for t in range(t_count):
+        a, b, c = 3 * t, 3 * t + 1, 3 * t + 2
+        deg[t] = ((p[a, 0] == p[b, 0] and p[a, 1] == p[b, 1] and p[a, 2] == p[b, 2])
+                  or (p[a, 0] == p[c, 0] and p[a, 1] == p[c, 1] and p[a, 2] == p[c, 2])
+                  or (p[b, 0] == p[c, 0] and p[b, 1] == p[c, 1] and p[b, 2] == p[c, 2]))
+    return deg
+
+
+@_jit
+def _triangle_frames(p, uv, deg):
+    """Step 3: (vOs (T, 3), vOt (T, 3), orient (T,), gwa (T,)) in the reference's float32
+    arithmetic and operation order; gwa is False on degenerate triangles."""
+    t_count = p.shape[0] // 3
+    os_n = np.empty((t_count, 3), np.float32)
+    ot_n = np.empty((t_count, 3), np.float32)
+    orient = np.empty(t_count, np.bool_)
+    gwa = np.empty(t_count, np.bool_)
+    v_os = np.empty(3, np.float32)
+    v_ot = np.empty(3, np.float32)
+    for t in range(t_count):
+        i = 3 * t
+        t21x = uv[i + 1, 0] - uv[i, 0]
+        t21y = uv[i + 1, 1] - uv[i, 1]
+        t31x = uv[i + 2, 0] - uv[i, 0]
+        t31y = uv[i + 2, 1] - uv[i, 1]
+        for k in range(3):
+            d1 = p[i + 1, k] - p[i, k]
+            d2 = p[i + 2, k] - p[i, k]
+            v_os[k] = t31y * d1 - t21y * d2
+            v_ot[k] = (-t31x) * d1 + t21x * d2
+        area = t21x * t31y - t21y * t31x
+        orient[t] = area > _F0
+        nz_area = abs(area) > FLT_MIN
+        len_os = np.sqrt(v_os[0] * v_os[0] + v_os[1] * v_os[1] + v_os[2] * v_os[2])
+        len_ot = np.sqrt(v_ot[0] * v_ot[0] + v_ot[1] * v_ot[1] + v_ot[2] * v_ot[2])
+        f_s = _F1 if area > _F0 else -_F1
+        sc_s = f_s / len_os if nz_area and len_os > FLT_MIN else _F0
+        sc_t = f_s / len_ot if nz_area and len_ot > FLT_MIN else _F0
+        mag_s = len_os / abs(area) if nz_area else _F0
+        mag_t = len_ot / abs(area) if nz_area else _F0
+        for k in range(3):
+            os_n[t, k] = v_os[k] * sc_s
+            ot_n[t, k] = v_ot[k] * sc_t
+        good = nz_area and mag_s > FLT_MIN and mag_t > FLT_MIN
+        gwa[t] = not good and not deg[t]
+    return os_n, ot_n, orient, gwa
+
+
+# ---- Step 4: neighbours --------------------------------------------------------------------
+
+
+@_jit
+def _sort_small(keys, lo, hi):
+    """Sort keys[lo:hi] ascending in place: insertion sort when short, numpy's otherwise."""
+    if hi - lo > _SMALL_SORT:
+        keys[lo:hi].sort()
+        return
+    for i in range(lo + 1, hi):
+        x = keys[i]
+        j = i - 1
+        while j >= lo and keys[j] > x:
+            keys[j + 1] = keys[j]
+            j -= 1
+        keys[j + 1] = x
+
+
+@_jit
+def _edge_lists(ids, deg):
+    """Edge uses of non-degenerate triangles bucketed by their smaller vertex id.
+
+    Returns (start (V + 1,), use (E,)): bucket v = use[start[v]:start[v + 1]], the corners e
+    whose edge e -> next(e) has min id v, in corner order.
     """
-    m = keys.size
-    pos_bits = max(1, int(m).bit_length())
-    if m == 0 or int(bound) >= (1 << (63 - pos_bits)):
-        return np.argsort(keys, kind="stable")
-    packed = np.sort((keys.astype(np.int64) << pos_bits) | np.arange(m, dtype=np.int64))
-    return packed & ((1 << pos_bits) - 1)
+    c = ids.size
+    n_v = 0
+    for i in range(c):
+        n_v = max(n_v, ids[i] + 1)
+    start = np.zeros(n_v + 1, np.int64)
+    for e in range(c):
+        if not deg[e // 3]:
+            nxt = e + 1 if e % 3 < 2 else e - 2
+            start[min(ids[e], ids[nxt]) + 1] += 1
+    for v in range(n_v):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    use = np.empty(start[n_v], np.int64)
+    for e in range(c):
+        if not deg[e // 3]:
+            nxt = e + 1 if e % 3 < 2 else e - 2
+            lo = min(ids[e], ids[nxt])
+            use[fill[lo]] = e
+            fill[lo] += 1
+    return start, use
 
 
-def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Reference vdot: x*x' + y*y' + z*z', left to right, in the arrays' precision.
+@_jit
+def _pair_edges(ids, deg):
+    """Step 4 as links: (lu, lv) corner pairs of one welded vertex joined by a paired edge.
 
-    Vectors are laid out component-first, (3, ...): each product then runs over contiguous
-    memory, which is what makes these passes bandwidth-bound rather than stride-bound.
+    Within a bucket of `_edge_lists`, uses are ordered by (other id, direction, corner): the
+    reference's pairing of the k-th reverse use of an edge (id a > id b) with its k-th forward
+    use. Reverse use r and forward use f link r with next(f) and next(r) with f.
     """
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    start, use = _edge_lists(ids, deg)
+    m = use.size
+    keys = np.empty(m, np.int64)
+    for v in range(start.size - 1):
+        lo, hi = start[v], start[v + 1]
+        k = hi - lo
+        for j in range(lo, hi):
+            e = use[j]
+            nxt = e + 1 if e % 3 < 2 else e - 2
+            other = max(ids[e], ids[nxt])
+            fwd = 1 if ids[e] < ids[nxt] else 0
+            keys[j] = (2 * other + fwd) * k + (j - lo)
+        _sort_small(keys, lo, hi)
+    lu = np.empty(m, np.int64)
+    lv = np.empty(m, np.int64)
+    n_links = 0
+    for v in range(start.size - 1):
+        lo, hi = start[v], start[v + 1]
+        k = hi - lo
+        j = lo
+        while j < hi:  # one run per (other id): reverse uses first, then forward
+            run = keys[j] // (2 * k)
+            n_rev = 0
+            while j + n_rev < hi and keys[j + n_rev] // k == 2 * run:
+                n_rev += 1
+            n_fwd = 0
+            while j + n_rev + n_fwd < hi and keys[j + n_rev + n_fwd] // k == 2 * run + 1:
+                n_fwd += 1
+            for q in range(min(n_rev, n_fwd)):
+                r = use[lo + keys[j + q] % k]
+                f = use[lo + keys[j + n_rev + q] % k]
+                lu[n_links] = r
+                lv[n_links] = f + 1 if f % 3 < 2 else f - 2
+                lu[n_links + 1] = r + 1 if r % 3 < 2 else r - 2
+                lv[n_links + 1] = f
+                n_links += 2
+            j += n_rev + n_fwd
+    return lu[:n_links], lv[:n_links]
 
 
-def _normalize_nz(v: np.ndarray) -> np.ndarray:
-    """Reference `if (VNotZero(v)) v = Normalize(v)`: scale by 1/length, float32, (3, N)."""
-    nz = (np.abs(v[0]) > FLT_MIN) | (np.abs(v[1]) > FLT_MIN) | (np.abs(v[2]) > FLT_MIN)
-    length = np.sqrt(_dot3(v, v))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.float32(1.0) / np.where(nz, length, np.float32(1.0))
-    inv[~nz] = np.float32(1.0)
-    return v * inv
+# ---- Step 5: groups ------------------------------------------------------------------------
 
 
-def _project(v: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Reference `vsub(v, vscale(vdot(n, v), n))` then normalize-if-nonzero, float32, (3, N)."""
-    return _normalize_nz(v - _dot3(n, v) * n)
+@_jit
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]  # path halving
+        x = parent[x]
+    return x
 
 
-def _triangle_frames(p: np.ndarray, uv: np.ndarray):
-    """Step 3 on all triangles: (vOs, vOt, orient, gwa) in the reference's float32 arithmetic.
-
-    p (3, C) and uv (2, C) component-first; vOs and vOt come back as (3, T).
-    """
-    p0, p1, p2 = p[:, 0::3], p[:, 1::3], p[:, 2::3]
-    t0, t1, t2 = uv[:, 0::3], uv[:, 1::3], uv[:, 2::3]
-    t21x = t1[0] - t0[0]
-    t21y = t1[1] - t0[1]
-    t31x = t2[0] - t0[0]
-    t31y = t2[1] - t0[1]
-    d1 = p1 - p0
-    d2 = p2 - p0
-    area = t21x * t31y - t21y * t31x
-    v_os = t31y * d1 - t21y * d2
-    v_ot = (-t31x) * d1 + t21x * d2
-    orient = area > 0
-    nz_area = np.abs(area) > FLT_MIN
-    len_os = np.sqrt(_dot3(v_os, v_os))
-    len_ot = np.sqrt(_dot3(v_ot, v_ot))
-    f_s = np.where(orient, np.float32(1.0), np.float32(-1.0)).astype(np.float32)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        ok_s = nz_area & (len_os > FLT_MIN)
-        ok_t = nz_area & (len_ot > FLT_MIN)
-        sc_s = np.where(ok_s, f_s / np.where(ok_s, len_os, 1), 0).astype(np.float32)
-        sc_t = np.where(ok_t, f_s / np.where(ok_t, len_ot, 1), 0).astype(np.float32)
-        abs_area = np.where(nz_area, np.abs(area), np.float32(1.0))
-        mag_s = np.where(nz_area, len_os / abs_area, 0)
-        mag_t = np.where(nz_area, len_ot / abs_area, 0)
-    os_n = v_os * sc_s
-    ot_n = v_ot * sc_t
-    good = nz_area & (mag_s > FLT_MIN) & (mag_t > FLT_MIN)
-    return os_n.astype(np.float32), ot_n.astype(np.float32), orient, ~good
-
-
-def _pair_edges(w: np.ndarray, good_tris: np.ndarray, n_ids: int):
-    """Step 4: matched edge uses among non-degenerate triangles.
-
-    Returns (fa, ea, fb, eb): triangle fa's edge ea (corner ea -> ea+1) is shared, reversed,
-    with triangle fb's edge eb. The reference sorts edge uses by (min id, max id, triangle) and
-    pairs each unpaired use with the first later unpaired use running the other way; that is
-    the k-th forward use with the k-th reverse use, in triangle order.
-    """
-    g = good_tris
-    wg = w[g]
-    a = wg.reshape(-1)
-    b = np.roll(wg, -1, axis=1).reshape(-1)  # edge e runs corner e -> corner e + 1
-    lo = np.minimum(a, b)
-    hi = np.maximum(a, b)
-    fwd = a < b
-    key = lo * np.int64(n_ids) + hi
-    # Entries are in triangle order, so a stable sort by (edge, direction) keeps that order.
-    m = a.size
-    s = stable_argsort(key * 2 + fwd, 2 * int(n_ids) ** 2)
-    ks = key[s]
-    fw = fwd[s]
-    if m == 0:
-        z = np.zeros(0, dtype=np.int64)
-        return z, z, z, z
-    newk = np.empty(m, dtype=bool)
-    newk[0] = True
-    newk[1:] = ks[1:] != ks[:-1]
-    kid = np.cumsum(newk) - 1
-    kstart = np.flatnonzero(newk)
-    ntot = np.diff(np.append(kstart, m))
-    n0 = np.bincount(kid, weights=~fw, minlength=kstart.size).astype(np.int64)
-    n1 = ntot - n0
-    pos = np.arange(m)
-    rank = pos - kstart[kid] - np.where(fw, n0[kid], 0)
-    sel = (~fw) & (rank < n1[kid])
-    ia = s[pos[sel]]
-    ib = s[kstart[kid[sel]] + n0[kid[sel]] + rank[sel]]
-    return g[ia // 3], ia % 3, g[ib // 3], ib % 3
+@_jit
+def _components(lu, lv, orient_t, gwa_t, deg):
+    """(C,) int64: per corner of a non-degenerate, non-GWA triangle, the smallest corner of its
+    component under links of equal orientation; -1 elsewhere (the reference's base groups)."""
+    c = 3 * orient_t.size
+    parent = np.arange(c)
+    for i in range(lu.size):
+        ta, tb = lu[i] // 3, lv[i] // 3
+        if gwa_t[ta] or gwa_t[tb] or orient_t[ta] != orient_t[tb]:
+            continue
+        a, b = _find(parent, lu[i]), _find(parent, lv[i])
+        if a < b:
+            parent[b] = a
+        elif b < a:
+            parent[a] = b
+    root = np.empty(c, np.int64)
+    for x in range(c):
+        t = x // 3
+        root[x] = -1 if deg[t] or gwa_t[t] else _find(parent, x)
+    return root
 
 
 def _replay_gwa_groups(comp: np.ndarray, n_comp: int, comp_orient: np.ndarray,
@@ -303,310 +608,294 @@ def _replay_gwa_groups(comp: np.ndarray, n_comp: int, comp_orient: np.ndarray,
     return comp_group, gwa_group, replayed
 
 
-def _corner_angles(p: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Angle at each corner between its two edges projected onto the corner normal (float32).
-
-    p, n (3, C) component-first.
-    """
-    pr = p.reshape(3, -1, 3)
-    prev = np.roll(pr, 1, axis=2).reshape(3, -1)  # corner order 2, 0, 1
-    nxt = np.roll(pr, -1, axis=2).reshape(3, -1)  # corner order 1, 2, 0
-    v1 = _project(prev - p, n)
-    v2 = _project(nxt - p, n)
-    cos = np.clip(_dot3(v1, v2), np.float32(-1.0), np.float32(1.0))
-    return np.arccos(cos.astype(np.float64)).astype(np.float32)
+# ---- Step 6: frames ------------------------------------------------------------------------
 
 
-def _corner_terms(os_n: np.ndarray, ot_n: np.ndarray, p: np.ndarray, n: np.ndarray):
-    """Step 6's per-corner inputs: vOs, vOt of the corner's triangle projected onto the corner
-    normal and normalized, (3, C) each, and the corner angle (C,).
-
-    Pure elementwise work, run over blocks of _BLOCK_TRIS triangles so that its many float32
-    temporaries stay in cache (about twice as fast as whole-array passes at 1M triangles).
-    """
-    c = p.shape[1]
-    proj_os = np.empty((3, c), dtype=np.float32)
-    proj_ot = np.empty((3, c), dtype=np.float32)
-    angle = np.empty(c, dtype=np.float32)
-    step = 3 * _BLOCK_TRIS
-    for lo in range(0, c, step):  # one iteration per block of triangles
-        hi = min(lo + step, c)
-        nb = n[:, lo:hi]
-        proj_os[:, lo:hi] = _project(np.repeat(os_n[:, lo // 3:hi // 3], 3, axis=1), nb)
-        proj_ot[:, lo:hi] = _project(np.repeat(ot_n[:, lo // 3:hi // 3], 3, axis=1), nb)
-        angle[lo:hi] = _corner_angles(p[:, lo:hi], nb)
-    return proj_os, proj_ot, angle
+@_jit
+def _project(v0, v1, v2, n0, n1, n2, out, row):
+    """Reference `vsub(v, vscale(vdot(n, v), n))` then normalize-if-nonzero, float32."""
+    d = n0 * v0 + n1 * v1 + n2 * v2
+    r0 = v0 - d * n0
+    r1 = v1 - d * n1
+    r2 = v2 - d * n2
+    if abs(r0) > FLT_MIN or abs(r1) > FLT_MIN or abs(r2) > FLT_MIN:
+        inv = _F1 / np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        r0, r1, r2 = r0 * inv, r1 * inv, r2 * inv
+    out[row, 0] = r0
+    out[row, 1] = r1
+    out[row, 2] = r2
 
 
-def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
-             angular_threshold_deg: float = DEFAULT_ANGULAR_THRESHOLD_DEG) -> MikkResult:
-    """Reference MikkTSpace frames for unwelded triangle corners (see the module docstring)."""
-    p = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
-    nrm = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
-    uv = np.ascontiguousarray(uvs, dtype=np.float32).reshape(-1, 2)
+@_jit
+def _corner_terms(os_n, ot_n, p, n):
+    """Step 6's per-corner inputs: the corner's triangle vOs and vOt projected onto the corner
+    normal and normalized, (C, 3) each, and the cosine of the corner angle between its two
+    edges projected the same way (C,), clipped to [-1, 1] (NaN stays NaN)."""
     c = p.shape[0]
-    if c % 3 or nrm.shape[0] != c or uv.shape[0] != c:
-        raise ValueError("positions, normals, uvs must have the same 3*T rows")
-    t_count = c // 3
-    thr = _thres_cos(angular_threshold_deg)
-
-    ids = weld_ids(p, nrm, uv)
-    n_ids = int(ids.max(initial=-1)) + 1
-    w = ids.reshape(t_count, 3)
-
-    # Step 2: degenerate triangles (equal positions; float compare).
-    pt = p.reshape(t_count, 3, 3)
-    deg = (np.all(pt[:, 0] == pt[:, 1], axis=1) | np.all(pt[:, 0] == pt[:, 2], axis=1)
-           | np.all(pt[:, 1] == pt[:, 2], axis=1))
-    good_tris = np.flatnonzero(~deg)
-
-    # Step 3: per-triangle frames, component-first from here on (see _dot3).
-    p_t = np.ascontiguousarray(p.T)
-    n_t = np.ascontiguousarray(nrm.T)
-    os_n, ot_n, orient_t, gwa_t = _triangle_frames(p_t, np.ascontiguousarray(uv.T))
-    gwa_t &= ~deg
-    good_corner = np.repeat(~deg, 3)
-    gwa_corner = np.repeat(gwa_t, 3)
-
-    # Step 4: neighbours; each matched edge links two corner pairs around the same vertices.
-    fa, ea, fb, eb = _pair_edges(w, good_tris, n_ids)
-    u = np.concatenate([3 * fa + ea, 3 * fa + (ea + 1) % 3])
-    v = np.concatenate([3 * fb + (eb + 1) % 3, 3 * fb + eb])
-
-    # Step 5: base components over non-GWA corners with equal orientation.
-    orient_c = np.repeat(orient_t, 3)
-    base = (~gwa_corner[u]) & (~gwa_corner[v]) & (orient_c[u] == orient_c[v])
-    graph = coo_matrix((np.ones(int(base.sum()), dtype=np.int8), (u[base], v[base])),
-                       shape=(c, c)).tocsr()
-    _, comp_all = connected_components(graph, directed=False)
-    seeded = good_corner & ~gwa_corner
-    # Compact labels 0..n_comp-1 for components of seeded corners; the reference's creation
-    # order is each component's first corner (comp_seed), used by the GWA replay.
-    comp_ids = comp_all[seeded]
-    used = np.zeros(int(comp_all.max(initial=-1)) + 1, dtype=bool)
-    used[comp_ids] = True
-    relabel = np.cumsum(used) - 1
-    comp = np.full(c, -1, dtype=np.int64)
-    comp[seeded] = relabel[comp_ids]
-    n_comp = int(used.sum())
-    seeded_idx = np.flatnonzero(seeded)
-    comp_seed = np.full(n_comp, c, dtype=np.int64)
-    np.minimum.at(comp_seed, comp[seeded_idx], seeded_idx)
-    comp_orient = np.zeros(n_comp, dtype=bool)
-    comp_orient[comp[seeded_idx]] = orient_c[seeded_idx]
-
-    group = np.full(c, -1, dtype=np.int64)
-    ordered = 0
-    if gwa_corner.any() and n_comp:
-        comp_group, gwa_group, ordered = _replay_gwa_groups(
-            comp, n_comp, comp_orient, comp_seed, gwa_corner & good_corner, u, v)
-        group[seeded] = comp_group[comp[seeded]]
-        group[gwa_corner] = gwa_group[gwa_corner]
-    else:
-        group[seeded] = comp[seeded]
-    assigned = group >= 0
-    n_groups = int(np.count_nonzero(np.bincount(group[assigned], minlength=1)))
-    orient_out = np.zeros(c, dtype=bool)
-    orient_out[assigned] = comp_orient[group[assigned]]
-
-    # Step 6: projected per-corner derivatives and angle weights, then sub-group sums.
-    proj_os, proj_ot, angle = _corner_terms(os_n, ot_n, p_t, n_t)
-    contrib_w = np.where(gwa_corner, np.float32(0.0), angle).astype(np.float64)
-
-    tangent = np.zeros((3, c), dtype=np.float32)
-    valid = np.zeros(c, dtype=bool)
-    split = 0
-    acc_idx = np.flatnonzero(assigned)
-    if acc_idx.size:
-        gsort = acc_idx[stable_argsort(group[acc_idx], c)]
-        gl = group[gsort]
-        newg = np.empty(gsort.size, dtype=bool)
-        newg[0] = True
-        newg[1:] = gl[1:] != gl[:-1]
-        gstart = np.flatnonzero(newg)
-        gsize = np.diff(np.append(gstart, gsort.size))
-        gid = np.cumsum(newg) - 1
-        corner_gid = np.full(c, -1, dtype=np.int64)
-        corner_gid[gsort] = gid
-        # Group members made contiguous once; every per-group pass below reads these.
-        os_s = proj_os[:, gsort]
-        ot_s = proj_ot[:, gsort]
-        w_s = contrib_w[gsort]
-        # A group's sum (every member in its sub-group) serves all corners without exclusions.
-        gsum = np.add.reduceat(os_s * w_s, gstart, axis=1)
-        gsum += 0.0  # the reference sums onto (0, 0, 0): an all -0 sum is +0
-        g_tan, g_ok = _normalize_sum(gsum)
-        # Gather per corner (from the small per-group table) rather than scatter per member.
-        tangent = g_tan[:, corner_gid]
-        valid = assigned & g_ok[corner_gid]
-        # Exclusions: pairs (f, t) of one group, neither GWA, with cosine <= threshold; each
-        # such f gets its own sum, the group's minus the excluded members' contributions.
-        excl_f, excl_t = _excluded_pairs(gstart, gsize, os_s, ot_s, ~gwa_corner[gsort], thr)
-        if excl_f.size:
-            f_pos, f_inv = np.unique(excl_f, return_inverse=True)
-            f_ids = gsort[f_pos]
-            wt = w_s[excl_t]
-            sub = np.stack([np.bincount(f_inv, weights=os_s[k, excl_t] * wt,
-                                        minlength=f_ids.size) for k in range(3)])
-            f_tan, f_ok = _normalize_sum(gsum[:, corner_gid[f_ids]] - sub)
-            tangent[:, f_ids] = f_tan
-            valid[f_ids] = f_ok
-            split = int(f_ids.size)
-
-    # Degenerate triangles: copy from the first non-degenerate corner with the same vertex id.
-    deg_c = np.flatnonzero(~good_corner)
-    if deg_c.size:
-        good_idx = np.flatnonzero(good_corner)
-        first_good = np.full(n_ids, -1, dtype=np.int64)
-        # Reverse assignment so the smallest corner index wins.
-        first_good[ids[good_idx[::-1]]] = good_idx[::-1]
-        src = first_good[ids[deg_c]]
-        has = src >= 0
-        tangent[:, deg_c[has]] = tangent[:, src[has]]
-        orient_out[deg_c[has]] = orient_out[src[has]]
-        valid[deg_c[has]] = valid[src[has]]
-        valid[deg_c[~has]] = False
-        orient_out[deg_c[~has]] = False
-
-    tangent[:, ~valid] = np.array([[1.0], [0.0], [0.0]], dtype=np.float32)
-    orient_out[~valid] = False
-    return MikkResult(
-        tangent=np.ascontiguousarray(tangent.T),
-        orient=orient_out,
-        valid=valid,
-        degenerate_triangles=int(deg.sum()),
-        group_with_any_triangles=int(gwa_t.sum()),
-        groups=n_groups,
-        ordered_groups=int(ordered),
-        split_corners=split,
-    )
+    proj_os = np.empty((c, 3), np.float32)
+    proj_ot = np.empty((c, 3), np.float32)
+    cos = np.empty(c, np.float32)
+    edges = np.empty((2, 3), np.float32)
+    for i in range(c):
+        t = i // 3
+        n0, n1, n2 = n[i, 0], n[i, 1], n[i, 2]
+        _project(os_n[t, 0], os_n[t, 1], os_n[t, 2], n0, n1, n2, proj_os, i)
+        _project(ot_n[t, 0], ot_n[t, 1], ot_n[t, 2], n0, n1, n2, proj_ot, i)
+        prev = i - 1 if i % 3 > 0 else i + 2
+        nxt = i + 1 if i % 3 < 2 else i - 2
+        _project(p[prev, 0] - p[i, 0], p[prev, 1] - p[i, 1], p[prev, 2] - p[i, 2],
+                 n0, n1, n2, edges, 0)
+        _project(p[nxt, 0] - p[i, 0], p[nxt, 1] - p[i, 1], p[nxt, 2] - p[i, 2],
+                 n0, n1, n2, edges, 1)
+        x = edges[0, 0] * edges[1, 0] + edges[0, 1] * edges[1, 1] + edges[0, 2] * edges[1, 2]
+        cos[i] = _F1 if x > _F1 else (-_F1 if x < -_F1 else x)
+    return proj_os, proj_ot, cos
 
 
-def _normalize_sum(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Reference normalize-if-nonzero of a float64 (3, N) sum: (unit float32 (3, N), nonzero).
-
-    The zero test is on the float32 value, as the reference accumulates in float32.
-    """
-    v32 = v.astype(np.float32)
-    nz = (np.abs(v32[0]) > FLT_MIN) | (np.abs(v32[1]) > FLT_MIN) | (np.abs(v32[2]) > FLT_MIN)
-    length = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = (v / np.where(nz, length, 1.0)).astype(np.float32)
-    out[:, ~nz] = 0.0
-    return out, nz
-
-
-def _excluded_pairs(gstart, gsize, os_s, ot_s, member_ok, thr):
-    """Sub-group exclusions: (f, t) pairs of one group that fail the angular test.
-
-    Arrays are in group order: group g is positions gstart[g] .. gstart[g] + gsize[g] of the
-    (3, N) projected vOs/vOt ``os_s``/``ot_s``; ``member_ok`` marks non-GWA members. Returns
-    positions (f, t) in that order. Only pairs of distinct non-GWA members in groups of two
-    or more can fail, and only in groups whose members are not provably within the threshold
-    of each other (_antipodal_free, _cone_safe): at the default 180 degree threshold a pair
-    fails only when its vectors are antiparallel to float32 rounding, so almost every group
-    is skipped without evaluating its pairs. The rest are bucketed by size: each size up to
-    _BUCKET_MAX is one dense (groups, k, k) float32 evaluation; larger groups enumerate their
-    k * k pairs in bounded chunks. Dots use the reference's operation order, and are
-    symmetric, so the decision is the reference's bit for bit.
-    """
-    empty = np.zeros(0, dtype=np.int64)
-    cand = np.add.reduceat(member_ok.astype(np.int64), gstart) >= 2
-    if cand.any():
-        safe = _antipodal_free if thr <= _ANTIPODAL_THR else _cone_safe
-        cand &= ~(safe(os_s, gstart, gsize, member_ok, thr)
-                  & safe(ot_s, gstart, gsize, member_ok, thr))
-    out_f, out_t = [], []
-    sizes = np.unique(gsize[cand])
-    for k in sizes[sizes <= _BUCKET_MAX].tolist():
-        gs = np.flatnonzero(cand & (gsize == k))
-        idx = gstart[gs][:, None] + np.arange(k)  # (G, k) positions
-        ok = member_ok[idx]
-        a_s = os_s[:, idx]  # (3, G, k)
-        a_t = ot_s[:, idx]
-        cs = _dot3(a_s[:, :, :, None], a_s[:, :, None, :])
-        ct = _dot3(a_t[:, :, :, None], a_t[:, :, None, :])
-        bad = (~((cs > thr) & (ct > thr)) & ok[:, :, None] & ok[:, None, :]
-               & ~np.eye(k, dtype=bool))
-        if bad.any():
-            g_i, i, j = np.nonzero(bad)
-            out_f.append(idx[g_i, i])
-            out_t.append(idx[g_i, j])
-    big = np.flatnonzero(cand & (gsize > _BUCKET_MAX))
-    if big.size:
-        pair_counts = gsize[big] ** 2
-        cuts = np.searchsorted(np.cumsum(pair_counts),
-                               np.arange(_PAIR_CHUNK, int(pair_counts.sum()), _PAIR_CHUNK))
-        for gs in np.split(big, cuts):
-            if gs.size == 0:
-                continue
-            k = gsize[gs]
-            kk = k * k
-            off = np.arange(int(kk.sum())) - np.repeat(np.cumsum(kk) - kk, kk)
-            kr = np.repeat(k, kk)
-            base = np.repeat(gstart[gs], kk)
-            pf = base + off // kr
-            pt = base + off % kr
-            m = member_ok[pf] & member_ok[pt] & (pf != pt)
-            pf, pt = pf[m], pt[m]
-            bad = ~((_dot3(os_s[:, pf], os_s[:, pt]) > thr)
-                    & (_dot3(ot_s[:, pf], ot_s[:, pt]) > thr))
-            if bad.any():
-                out_f.append(pf[bad])
-                out_t.append(pt[bad])
-    if not out_f:
-        return empty, empty
-    return np.concatenate(out_f), np.concatenate(out_t)
+@_jit
+def _pairwise_block(a, lo, n):
+    """numpy's pairwise sum of a[lo:lo + n] for n <= _PW_BLOCK: sequential below 8 terms,
+    else 8 accumulators combined as a tree, then the remainder."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        j = lo + i
+        r0, r1, r2, r3 = r0 + a[j], r1 + a[j + 1], r2 + a[j + 2], r3 + a[j + 3]
+        r4, r5, r6, r7 = r4 + a[j + 4], r5 + a[j + 5], r6 + a[j + 6], r7 + a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
 
 
-_CONE_TOL = 1e-5  # length tolerance of members, and the margin for float32 rounding
-_ANTIPODAL_THR = -0.999  # thresholds at or below this cosine use _antipodal_free
+@_jit
+def _pairwise(a, lo, n):
+    """Sum of a[lo:lo + n] in numpy's pairwise order, the order of ``np.add.reduceat``:
+    above _PW_BLOCK terms, the sum of the halves split at a multiple of 8. The recursion runs
+    on an explicit stack (numba's on-disk cache does not hold recursive functions)."""
+    if n <= _PW_BLOCK:
+        return _pairwise_block(a, lo, n)
+    node_lo = np.empty(128, np.int64)
+    node_n = np.empty(128, np.int64)
+    node_state = np.zeros(128, np.int64)  # 0: left half next, 1: right half next, 2: add
+    vals = np.empty(128, np.float64)
+    node_lo[0], node_n[0] = lo, n
+    sp, vp = 1, 0
+    while sp:
+        i = sp - 1
+        m = node_n[i]
+        if m <= _PW_BLOCK:
+            vals[vp] = _pairwise_block(a, node_lo[i], m)
+            vp += 1
+            sp -= 1
+            continue
+        half = m // 2 - (m // 2) % 8
+        if node_state[i] < 2:
+            node_lo[sp] = node_lo[i] + (half if node_state[i] else 0)
+            node_n[sp] = m - half if node_state[i] else half
+            node_state[sp] = 0
+            node_state[i] += 1
+            sp += 1
+        else:
+            vals[vp - 2] = vals[vp - 2] + vals[vp - 1]
+            vp -= 1
+            sp -= 1
+    return vals[0]
 
 
-def _antipodal_free(field: np.ndarray, gstart: np.ndarray, gsize: np.ndarray,
-                    member_ok: np.ndarray, thr: np.float32) -> np.ndarray:
-    """Per group: True when no two non-GWA members can have a float32 cosine <= thr, for
+@_jit
+def _normalize_sum(s0, s1, s2, tangent, row):
+    """Reference normalize-if-nonzero of a float64 sum into tangent[row] (float32); the zero
+    test is on the float32 value, as the reference accumulates in float32. True if nonzero."""
+    nz = (abs(np.float32(s0)) > FLT_MIN or abs(np.float32(s1)) > FLT_MIN
+          or abs(np.float32(s2)) > FLT_MIN)
+    if nz:
+        length = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        tangent[row, 0] = s0 / length
+        tangent[row, 1] = s1 / length
+        tangent[row, 2] = s2 / length
+    return nz
+
+
+@_jit
+def _antipodal_free(field, members, lo, hi, ok):
+    """True when no two members flagged `ok` can have a float32 cosine <= thr, for
     thr <= _ANTIPODAL_THR (the default 180 degree threshold has thr = -1).
 
     Why it is sound: such a pair needs |a|, |b| >= 0.998 (every member is checked to have
-    |a|^2 <= 1.002) and a + b within 0.07 of zero. Some component k of a has |a_k| >= 0.576,
-    so the group would hold values >= 0.5 and <= -0.5 in component k. A group where no
-    component spans [-0.5, 0.5] is therefore safe. NaN members fail every comparison and are
-    not safe. Six min/max reductions, no per-pair work. ``gsize`` and ``member_ok`` are unused
-    (the signature is _cone_safe's): counting GWA members too only makes a group less safe.
+    |a|^2 <= 1.002) and |a + b| <= 0.078. Then for the components of a at or above 0.5 in
+    magnitude (there is one, |a|^2 >= 0.996), b must stay within 0.078 of their negation;
+    a component of b not reaching 0.5 in magnitude needs a deviation |a_k| - 0.5, and the
+    deviations that length allows (0.078 in all) fall short of that for every split of a's
+    length into components. So some component holds values >= 0.5 and <= -0.5 in the group,
+    and a group where none does is safe. NaN members fail every comparison: not safe.
     """
-    with np.errstate(invalid="ignore", over="ignore"):
-        lo = np.minimum.reduceat(field, gstart, axis=1)
-        hi = np.maximum.reduceat(field, gstart, axis=1)
-        short = np.maximum.reduceat(_dot3(field, field), gstart) <= np.float32(1.002)
-    spans = (lo <= np.float32(-0.5)) & (hi >= np.float32(0.5))
-    # A NaN anywhere in a group makes lo/hi NaN there: neither comparison holds, so force it.
-    bad = np.isnan(lo) | np.isnan(hi)
-    return short & ~(spans | bad).any(axis=0)
+    lo0 = lo1 = lo2 = np.float32(np.inf)
+    hi0 = hi1 = hi2 = np.float32(-np.inf)
+    for j in range(lo, hi):
+        m = members[j]
+        if not ok[m]:
+            continue
+        a0, a1, a2 = field[m, 0], field[m, 1], field[m, 2]
+        if not (a0 * a0 + a1 * a1 + a2 * a2 <= _SHORT):  # also catches NaN
+            return False
+        lo0, lo1, lo2 = min(lo0, a0), min(lo1, a1), min(lo2, a2)
+        hi0, hi1, hi2 = max(hi0, a0), max(hi1, a1), max(hi2, a2)
+    return not ((lo0 <= -_HALF and hi0 >= _HALF) or (lo1 <= -_HALF and hi1 >= _HALF)
+                or (lo2 <= -_HALF and hi2 >= _HALF))
 
 
-def _cone_safe(field: np.ndarray, gstart: np.ndarray, gsize: np.ndarray,
-               member_ok: np.ndarray, thr: np.float32) -> np.ndarray:
-    """Per group: True when no two of its non-GWA members can have a float32 cosine <= thr.
+@_jit
+def _group_members(group):
+    """Assigned corners grouped: (start (G + 1,), members) with members ascending per group."""
+    c = group.size
+    n_slots = 0
+    for i in range(c):
+        n_slots = max(n_slots, group[i] + 1)
+    start = np.zeros(n_slots + 1, np.int64)
+    for i in range(c):
+        if group[i] >= 0:
+            start[group[i] + 1] += 1
+    for g in range(n_slots):
+        start[g + 1] += start[g]
+    fill = start[:-1].copy()
+    members = np.empty(start[n_slots], np.int64)
+    for i in range(c):
+        g = group[i]
+        if g >= 0:
+            members[fill[g]] = i
+            fill[g] += 1
+    return start, members
 
-    Why it is sound: if every member a (|a| = 1 within _CONE_TOL) has cos(a, c) >= m > 0 for
-    one unit axis c (here the members' normalised mean), any two members are at most
-    2 acos(m) apart, so their true dot is at least |a||b| (2 m^2 - 1). Every float32 rounding
-    on the way (the axis, the dots, the lengths) is a few 1e-7, well inside the _CONE_TOL
-    margins taken at each step. Anything that breaks the premise (zero or NaN members, a
-    spread wider than a hemisphere) is not safe and goes to the exact pairwise test.
+
+@_jit
+def _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent, valid):
+    """Corners of one group with a member outside their angular sub-group: each gets the
+    group's sum (sums[0]) minus the excluded members' terms, added in corner order. Pairs of
+    distinct `ok` (non-GWA) members are tested with the reference's float32 dots; the test is
+    symmetric, so the decision is the reference's bit for bit. Returns how many corners."""
+    split = 0
+    for jf in range(lo, hi):
+        f = members[jf]
+        if not ok[f]:
+            continue
+        sub0, sub1, sub2 = 0.0, 0.0, 0.0
+        hit = False
+        for jt in range(lo, hi):
+            t = members[jt]
+            if t == f or not ok[t]:
+                continue
+            cs = (proj_os[f, 0] * proj_os[t, 0] + proj_os[f, 1] * proj_os[t, 1]
+                  + proj_os[f, 2] * proj_os[t, 2])
+            ct = (proj_ot[f, 0] * proj_ot[t, 0] + proj_ot[f, 1] * proj_ot[t, 1]
+                  + proj_ot[f, 2] * proj_ot[t, 2])
+            if not (cs > thr and ct > thr):
+                hit = True
+                sub0 += np.float64(proj_os[t, 0]) * w[t]
+                sub1 += np.float64(proj_os[t, 1]) * w[t]
+                sub2 += np.float64(proj_os[t, 2]) * w[t]
+        if hit:
+            valid[f] = _normalize_sum(sums[0, 0] - sub0, sums[1, 0] - sub1, sums[2, 0] - sub2,
+                                      tangent, f)
+            if not valid[f]:
+                tangent[f, 0], tangent[f, 1], tangent[f, 2] = _F0, _F0, _F0
+            split += 1
+    return split
+
+
+@_jit
+def _accumulate(group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, bounded):
+    """Step 6 per group: (tangent (C, 3), valid, orient, groups, corners split).
+
+    A member's term is its projected vOs times its angle (zero for GWA corners), in float64.
+    The group's sum (numpy reduceat order: the first term plus the pairwise sum of the rest,
+    then + 0.0 so an all -0 sum is +0) serves every corner with no exclusion; `_exclusions`
+    handles the rest, skipped where `bounded` (thr <= _ANTIPODAL_THR) and `_antipodal_free`
+    holds for both fields. Unassigned and zero-sum corners get (1, 0, 0), orient False.
     """
-    tol = np.float32(_CONE_TOL)
-    a = np.where(member_ok, field, np.float32(0.0))
-    s = np.add.reduceat(a, gstart, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        axis = np.repeat(_normalize_nz(s), gsize, axis=1)
-        d = np.where(member_ok, _dot3(a, axis), np.inf)
-        dev = np.where(member_ok, np.abs(np.sqrt(_dot3(a, a)) - 1), np.float32(0.0))
-        m = (np.minimum.reduceat(d, gstart).astype(np.float64) - _CONE_TOL) \
-            / (1.0 + _CONE_TOL) ** 2
-        cos_pair = 2.0 * m * m - 1.0
-        low = np.where(cos_pair < 0, cos_pair * (1 + _CONE_TOL) ** 2,
-                       cos_pair * (1 - _CONE_TOL) ** 2)
-        return (m > 0) & (np.maximum.reduceat(dev, gstart) <= tol) & \
-            (low - _CONE_TOL > float(thr))
+    c = group.size
+    tangent = np.zeros((c, 3), np.float32)
+    tangent[:, 0] = _F1
+    valid = np.zeros(c, np.bool_)
+    orient = np.zeros(c, np.bool_)
+    ok = np.empty(c, np.bool_)
+    w = np.empty(c, np.float64)
+    for i in range(c):
+        ok[i] = not gwa_t[i // 3]
+        w[i] = np.float64(angle[i]) if ok[i] else 0.0
+    start, members = _group_members(group)
+    largest = 0
+    for g in range(start.size - 1):
+        largest = max(largest, start[g + 1] - start[g])
+    terms = np.empty((3, largest), np.float64)  # one group's terms
+    sums = np.empty((3, 1), np.float64)
+    n_groups = 0
+    split = 0
+    for g in range(start.size - 1):
+        lo, hi = start[g], start[g + 1]
+        if hi == lo:
+            continue
+        n_groups += 1
+        n_ok = 0
+        for j in range(lo, hi):
+            m = members[j]
+            n_ok += ok[m]
+            for k in range(3):
+                terms[k, j - lo] = np.float64(proj_os[m, k]) * w[m]
+        for k in range(3):
+            sums[k, 0] = terms[k, 0] + _pairwise(terms[k], 1, hi - lo - 1) + 0.0
+        row = members[lo]
+        nz = _normalize_sum(sums[0, 0], sums[1, 0], sums[2, 0], tangent, row)
+        for j in range(lo, hi):
+            m = members[j]
+            valid[m] = nz
+            if nz:
+                tangent[m, 0], tangent[m, 1], tangent[m, 2] = (
+                    tangent[row, 0], tangent[row, 1], tangent[row, 2])
+        if n_ok < 2 or (bounded and _antipodal_free(proj_os, members, lo, hi, ok)
+                        and _antipodal_free(proj_ot, members, lo, hi, ok)):
+            continue
+        split += _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent,
+                             valid)
+    for i in range(c):
+        if not valid[i]:
+            tangent[i, 0], tangent[i, 1], tangent[i, 2] = _F1, _F0, _F0
+            orient[i] = False
+        elif group[i] >= 0:
+            orient[i] = group_orient[group[i]]
+    return tangent, valid, orient, n_groups, split
+
+
+@_jit
+def _copy_degenerate(ids, deg, tangent, orient, valid):
+    """Corners of degenerate triangles take the frame of the first non-degenerate corner with
+    the same vertex id, or the reference's default (1, 0, 0), orient False, invalid."""
+    n_v = 0
+    for i in range(ids.size):
+        n_v = max(n_v, ids[i] + 1)
+    first_good = np.full(n_v, -1, np.int64)
+    for i in range(ids.size):
+        if not deg[i // 3] and first_good[ids[i]] < 0:
+            first_good[ids[i]] = i
+    for i in range(ids.size):
+        if not deg[i // 3]:
+            continue
+        s = first_good[ids[i]]
+        if s >= 0:
+            for k in range(3):
+                tangent[i, k] = tangent[s, k]
+            orient[i] = orient[s]
+            valid[i] = valid[s]
+        else:
+            tangent[i, 0], tangent[i, 1], tangent[i, 2] = _F1, _F0, _F0
+            orient[i] = False
+            valid[i] = False
+

@@ -1,94 +1,193 @@
-"""The shortcuts inside cooker.mikktspace give exactly what the plain computation gives.
+"""The compiled kernels inside cooker.mikktspace give what the plain computation gives.
 
-The module skips work the reference does (the per-pair angular test of most groups, stable
-argsorts, whole-array passes); each shortcut is checked here against the brute-force
-computation on inputs built to break it: antiparallel and near-antiparallel vectors, zero
-vectors, NaN, subnormal components, groups of every size, and non-default thresholds.
+The module skips work the reference does (the per-pair angular test of most groups) and uses
+its own data structures (a hash weld with a table of recent vertices, per-vertex edge lists,
+union-find); each is checked here against a brute-force statement of the same rule, on inputs
+built to break it: antiparallel and near-antiparallel vectors, zero vectors, NaN, subnormal
+components, groups of every size, non-default thresholds, signed zeros, hash-table growth,
+non-manifold edges. Then the whole kernel against the reference C (when a compiler and the
+shared sources exist) on meshes of the classes that break kernels: mirrored, noisy and
+zero-area uvs, degenerate triangles, NaN normals, huge coordinates; and on the edge cases of
+size (no triangle, one triangle).
 """
 
 from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cooker import mikktspace as mk
+from tests.support import mikktspace_c
+from tests.support.meshes import plane_grid
+from tests.support.paths import REPO_ROOT
 
 
 def _groups(rng: np.random.Generator, n_groups: int, max_size: int):
-    """Random (3, N) unit vectors in contiguous groups, with the hard cases mixed in."""
+    """(group (C,), proj_os (C, 3), proj_ot, gwa_t (T,)): random unit vectors in groups whose
+    members are scattered over the corners, with the hard cases mixed in."""
     gsize = rng.integers(1, max_size + 1, n_groups)
-    gstart = np.concatenate([[0], np.cumsum(gsize)[:-1]])
-    n = int(gsize.sum())
-    v = rng.normal(size=(3, n)).astype(np.float32)
-    # Most groups are tight cones (as on smooth meshes), some spread over the sphere.
-    tight = np.repeat(rng.random(n_groups) < 0.7, gsize)
-    axis = np.repeat(rng.normal(size=(3, n_groups)), gsize, axis=1)
-    v[:, tight] = (axis[:, tight] + 0.05 * v[:, tight]).astype(np.float32)
-    v = mk._normalize_nz(v)
-    kind = rng.random(n)
-    flip = np.flatnonzero(kind < 0.05)  # the exact negation of the group's first member
-    first = np.repeat(gstart, gsize)
-    v[:, flip] = -v[:, first[flip]]
-    near = np.flatnonzero((kind >= 0.05) & (kind < 0.08))  # antiparallel to a few ulps
-    v[:, near] = np.nextafter(-v[:, first[near]], np.float32(0.0))
-    v[:, (kind >= 0.08) & (kind < 0.1)] = 0.0
-    v[:, (kind >= 0.1) & (kind < 0.11)] = np.nan
-    v[:, (kind >= 0.11) & (kind < 0.12)] = np.float32(1e-20)  # squares underflow
-    member_ok = rng.random(n) > 0.05
-    return gstart, gsize, np.ascontiguousarray(v), member_ok
+    c = -(-int(gsize.sum()) // 3) * 3
+    group = np.full(c, -1, dtype=np.int64)
+    group[rng.permutation(c)[:gsize.sum()]] = np.repeat(np.arange(n_groups), gsize)
+    v = rng.normal(size=(c, 3)).astype(np.float32)
+    tight = rng.random(n_groups) < 0.7  # most groups are tight cones, as on smooth meshes
+    axis = rng.normal(size=(n_groups, 3))
+    sel = (group >= 0) & tight[group]
+    v[sel] = (axis[group[sel]] + 0.05 * v[sel]).astype(np.float32)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    first = np.full(n_groups, -1)
+    first[group[group >= 0][::-1]] = np.flatnonzero(group >= 0)[::-1]
+    kind = rng.random(c)
+    g = np.maximum(group, 0)
+    flip = (kind < 0.05) & (group >= 0)  # the exact negation of the group's first member
+    v[flip] = -v[first[g[flip]]]
+    near = (kind >= 0.05) & (kind < 0.08) & (group >= 0)  # antiparallel to a few ulps
+    v[near] = np.nextafter(-v[first[g[near]]], np.float32(0.0))
+    v[(kind >= 0.08) & (kind < 0.1)] = 0.0
+    v[(kind >= 0.1) & (kind < 0.11)] = np.nan
+    v[(kind >= 0.11) & (kind < 0.12)] = np.float32(1e-20)  # squares underflow
+    gwa_t = rng.random(c // 3) < 0.05
+    return group, np.ascontiguousarray(v), np.ascontiguousarray(v[:, [1, 2, 0]]), gwa_t
 
 
-def _brute_force_exclusions(gstart, gsize, os_s, ot_s, member_ok, thr):
-    pairs = set()
-    for g0, k in zip(gstart.tolist(), gsize.tolist(), strict=True):
-        for f in range(g0, g0 + k):
-            for t in range(g0, g0 + k):
-                if f == t or not (member_ok[f] and member_ok[t]):
-                    continue
-                cs = mk._dot3(os_s[:, f], os_s[:, t])
-                ct = mk._dot3(ot_s[:, f], ot_s[:, t])
-                if not (cs > thr and ct > thr):
-                    pairs.add((f, t))
-    return pairs
+def _brute_force_frames(group, proj_os, proj_ot, angle, gwa_t, thr):
+    """Step 6 as stated: per corner, the angle-weighted sum over its sub-group, normalized
+    (float64, summed in any order); which corners have a member outside their sub-group; and
+    per corner whether its sum is well conditioned (not a cancellation to below 1e-6 of the
+    group's term magnitudes, where the direction is rounding noise in any summation order:
+    the kernel subtracts excluded terms from the group's sum)."""
+    ok = ~np.repeat(gwa_t, 3)
+    w = np.where(ok, angle, 0).astype(np.float64)
+    tangent = np.tile(np.float64([1, 0, 0]), (group.size, 1))
+    split = np.zeros(group.size, dtype=bool)
+    conditioned = np.ones(group.size, dtype=bool)
+    for g in np.unique(group[group >= 0]).tolist():
+        members = np.flatnonzero(group == g)
+        for f in members.tolist():
+            keep = []
+            for t in members.tolist():
+                cs = (proj_os[f, 0] * proj_os[t, 0] + proj_os[f, 1] * proj_os[t, 1]
+                      + proj_os[f, 2] * proj_os[t, 2])
+                ct = (proj_ot[f, 0] * proj_ot[t, 0] + proj_ot[f, 1] * proj_ot[t, 1]
+                      + proj_ot[f, 2] * proj_ot[t, 2])
+                passes = t == f or not (ok[f] and ok[t]) or (cs > thr and ct > thr)
+                keep.append(passes)
+                split[f] |= not passes
+            terms = proj_os[members].astype(np.float64) * w[members, None]
+            s = terms[keep].sum(0)
+            conditioned[f] = np.linalg.norm(s) > 1e-6 * np.abs(terms).sum()
+            if (np.abs(s.astype(np.float32)) > mk.FLT_MIN).any():
+                tangent[f] = s / np.linalg.norm(s)
+    return tangent, split, conditioned
 
 
 @pytest.mark.parametrize("angle_deg", [180.0, 179.9, 120.0, 90.0, 30.0, 0.0])
-def test_excluded_pairs_equal_the_brute_force_pair_test(angle_deg):
+def test_sub_group_frames_equal_the_brute_force_statement(angle_deg):
     rng = np.random.default_rng(int(angle_deg * 10))
-    gstart, gsize, os_s, member_ok = _groups(rng, 600, 30)  # sizes beyond _BUCKET_MAX too
-    ot_s = np.ascontiguousarray(os_s[[1, 2, 0]])
+    group, os_, ot_, gwa_t = _groups(rng, 300, 30)
+    angle = rng.uniform(0.1, 3.0, group.size).astype(np.float32)
     thr = mk._thres_cos(angle_deg)
-    f, t = mk._excluded_pairs(gstart, gsize, os_s, ot_s, member_ok, thr)
-    got = set(zip(f.tolist(), t.tolist(), strict=True))
-    assert len(got) == f.size, "a pair was reported twice"
-    assert got == _brute_force_exclusions(gstart, gsize, os_s, ot_s, member_ok, thr)
+    tangent, valid, _, n_groups, split = mk._accumulate(
+        group, np.zeros(group.size, bool), os_, ot_, angle, gwa_t, thr,
+        thr <= mk._ANTIPODAL_THR)
+    want, want_split, conditioned = _brute_force_frames(group, os_, ot_, angle, gwa_t, thr)
+    assert n_groups == 300
+    assert split == int(want_split.sum())
+    fin = np.isfinite(want).all(1) & valid & conditioned
+    assert fin.sum() > 0.6 * np.count_nonzero(group >= 0), "most corners must be compared"
+    np.testing.assert_allclose(tangent[fin], want[fin], atol=2e-6)
+    assert (tangent[~valid] == np.float32([1, 0, 0])).all()
 
 
-@pytest.mark.parametrize("safe_test", [mk._antipodal_free, mk._cone_safe])
-def test_group_safety_tests_never_pass_a_group_with_a_failing_pair(safe_test):
+def test_antipodal_bound_never_passes_a_group_with_a_failing_pair():
     rng = np.random.default_rng(7)
-    gstart, gsize, v, member_ok = _groups(rng, 4000, 12)
+    group, v, _, _ = _groups(rng, 3000, 12)
+    ok = rng.random(group.size) > 0.05
     thr = mk._thres_cos(180.0)
-    safe = safe_test(v, gstart, gsize, member_ok, thr)
-    failing = _brute_force_exclusions(gstart, gsize, v, v, member_ok, thr)
-    group_of = np.repeat(np.arange(gstart.size), gsize)
-    assert failing, "the generator must produce failing pairs for this test to mean anything"
-    assert not any(safe[group_of[f]] for f, _ in failing)
-    # And the shortcut is worth having: most tight, clean groups are recognised as safe.
-    assert safe.mean() > 0.3
+    start, members = mk._group_members(group)
+    failing = safe = 0
+    for g in range(start.size - 1):
+        lo, hi = start[g], start[g + 1]
+        m = members[lo:hi][ok[members[lo:hi]]]
+        d = v[m, 0][:, None] * v[m, 0] + v[m, 1][:, None] * v[m, 1] + v[m, 2][:, None] * v[m, 2]
+        fails = bool((~(d > thr) & ~np.eye(m.size, dtype=bool)).any())
+        is_safe = mk._antipodal_free(v, members, lo, hi, ok)
+        assert not (fails and is_safe), f"group {g} passed with an antiparallel pair"
+        failing += fails
+        safe += is_safe
+    assert failing > 100, "the generator must produce failing pairs for this to mean anything"
+    assert safe > 0.3 * (start.size - 1), "the bound must recognise most tight, clean groups"
 
 
-def test_stable_argsort_matches_numpy_on_both_paths():
-    rng = np.random.default_rng(3)
-    keys = rng.integers(0, 50, 10_000)
-    assert np.array_equal(mk.stable_argsort(keys, 50), np.argsort(keys, kind="stable"))
-    big = rng.integers(0, 1 << 62, 1000)  # does not pack with positions: plain stable argsort
-    assert np.array_equal(mk.stable_argsort(big, 1 << 62), np.argsort(big, kind="stable"))
-    assert mk.stable_argsort(np.zeros(0, dtype=np.int64), 1).size == 0
+@pytest.mark.parametrize("n", [*range(0, 20), 127, 128, 129, 130, 255, 256, 257, 1000, 5003])
+def test_pairwise_sum_is_numpy_reduceat_bit_for_bit(n):
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=n + 1) * 10.0 ** rng.integers(-8, 8, n + 1)
+    want = np.add.reduceat(a, [0])[0]
+    assert mk._pairwise(a, 1, n) + a[0] == want
+
+
+def _groups_of(ids: np.ndarray) -> set[frozenset[int]]:
+    out: dict[int, set[int]] = {}
+    for i, g in enumerate(ids.tolist()):
+        out.setdefault(g, set()).add(i)
+    return {frozenset(s) for s in out.values()}
+
+
+def test_weld_is_float_equality_of_all_eight_values():
+    rng = np.random.default_rng(2)
+    c = 60_000  # far more vertices than the first table and the recent table hold
+    vals = np.float32([0.0, -0.0, 1.0, np.nan, 1e-45, -1e-45, np.inf, 2.5])
+    p = vals[rng.integers(0, 8, (c, 3))]
+    n = vals[rng.integers(0, 8, (c, 3))]
+    uv = vals[rng.integers(0, 3, (c, 2))]
+    ids = mk._weld(p, n, uv)
+    key = np.concatenate([p, n, uv], 1) + np.float32(0.0)  # -0 == +0 as floats
+    nan = np.isnan(key).any(1)
+    _, want = np.unique(key[~nan], axis=0, return_inverse=True)
+    assert _groups_of(ids[~nan]) == _groups_of(want.reshape(-1))
+    assert np.unique(ids[nan]).size == nan.sum(), "a NaN corner equals nothing"
+    assert not np.isin(ids[nan], ids[~nan]).any()
+    first = np.unique(ids[~nan], return_index=True)[1]
+    assert (np.diff(first) > 0).all(), "ids count in order of first appearance"
+
+
+def _brute_force_links(ids: np.ndarray, deg: np.ndarray) -> list[tuple[int, int]]:
+    uses: dict[tuple[int, int], list[tuple[bool, int]]] = {}
+    for e in range(ids.size):
+        if deg[e // 3]:
+            continue
+        nxt = e + 1 if e % 3 < 2 else e - 2
+        a, b = int(ids[e]), int(ids[nxt])
+        uses.setdefault((min(a, b), max(a, b)), []).append((a < b, e))
+    links = []
+    for lst in uses.values():
+        rev = [e for fwd, e in lst if not fwd]
+        fwd = [e for f, e in lst if f]
+        for r, f in zip(rev, fwd, strict=False):  # k-th reverse with k-th forward use
+            links.append((r, f + 1 if f % 3 < 2 else f - 2))
+            links.append((r + 1 if r % 3 < 2 else r - 2, f))
+    return sorted(links)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_edge_pairing_is_kth_reverse_with_kth_forward_use(seed):
+    rng = np.random.default_rng(seed)
+    nv = [6, 12, 40, 3][seed]  # few vertices: many non-manifold edges, long edge lists
+    tri = rng.integers(0, nv, (400, 3))
+    ids = tri.reshape(-1).astype(np.int64)
+    deg = (tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])
+    lu, lv = mk._pair_edges(ids, deg)
+    # A list, not a set: two triangles sharing two edges link the same corners twice.
+    assert sorted(zip(lu.tolist(), lv.tolist(), strict=True)) == _brute_force_links(ids, deg)
 
 
 def test_zero_degree_threshold_leaves_each_corner_its_own_triangle_frame():
-    # A fan of 6 triangles around one vertex, one uv chart, smooth normal: with a 0 degree
+    # A fan of 6 triangles around one vertex, one uv chart, normal +z: with a 0 degree
     # threshold no other corner passes the angular test, so the centre corners keep their own
     # triangle's projected vOs (the reference always keeps a corner's own triangle).
     ang = np.linspace(0, 2 * np.pi, 7)[:-1]
@@ -104,25 +203,87 @@ def test_zero_degree_threshold_leaves_each_corner_its_own_triangle_frame():
     r0 = mk.generate(p, n, uv, angular_threshold_deg=0.0)
     r180 = mk.generate(p, n, uv)
     assert r0.valid.all() and r180.valid.all()
-    own = mk._project(np.repeat(mk._triangle_frames(
-        np.ascontiguousarray(p.T), np.ascontiguousarray(uv.T))[0], 3, axis=1),
-        np.ascontiguousarray(n.T)).T  # each corner's own triangle vOs, projected, normalised
+    os_n = mk._triangle_frames(p, uv, np.zeros(6, bool))[0].astype(np.float64)
+    own = os_n.copy()
+    own[:, 2] = 0.0  # projected onto the plane of the normal +z, then normalized
+    own /= np.linalg.norm(own, axis=1, keepdims=True)
     centre = np.arange(0, 18, 3)
-    np.testing.assert_allclose(r0.tangent[centre], own[centre], atol=1e-6)
+    np.testing.assert_allclose(r0.tangent[centre], own, atol=1e-6)
     assert r0.split_corners >= 6
     # At the default threshold the centre is one smooth vertex: one shared frame.
     assert np.ptp(r180.tangent[centre], axis=0).max() < 1e-6
     assert r180.split_corners == 0
 
 
-def test_block_boundaries_do_not_change_the_result(monkeypatch):
-    rng = np.random.default_rng(11)
-    t = 5000
-    p = rng.normal(size=(3 * t, 3)).astype(np.float32)
-    n = rng.normal(size=(3 * t, 3)).astype(np.float32)
-    uv = rng.random((3 * t, 2)).astype(np.float32)
-    whole = mk.generate(p, n, uv)
-    monkeypatch.setattr(mk, "_BLOCK_TRIS", 7)
-    blocked = mk.generate(p, n, uv)
-    assert np.array_equal(whole.tangent.view(np.uint32), blocked.tangent.view(np.uint32))
-    assert np.array_equal(whole.orient, blocked.orient)
+@pytest.mark.parametrize("t_count", [0, 1])
+def test_no_triangle_and_one_triangle(t_count):
+    p = np.float32([[0, 0, 0], [1, 0, 0], [0, 1, 0]])[: 3 * t_count]
+    n = np.float32([[0, 0, 1]] * 3)[: 3 * t_count]
+    uv = np.float32([[0, 0], [1, 0], [0, 1]])[: 3 * t_count]
+    r = mk.generate(p, n, uv)
+    assert r.tangent.shape == (3 * t_count, 3) and r.valid.all()
+    assert r.groups == 3 * t_count
+    np.testing.assert_array_equal(r.tangent, np.float32([[1, 0, 0]] * 3 * t_count).reshape(-1, 3))
+    assert r.orient.all()  # counter-clockwise uvs: positive area
+
+
+def _mesh(rng: np.random.Generator, kind: str):
+    """Unwelded corners of a bumpy, randomly sized grid of one of the classes named above."""
+    nx, ny = (int(k) for k in rng.integers(2, 12, 2))
+    v, tri = plane_grid(nx, ny)
+    v = v.astype(np.float32)
+    v[:, 2] = rng.normal(size=len(v)) * 0.3
+    n = rng.normal(size=(len(v), 3)).astype(np.float32) * 0.2 + np.float32([0, 0, 1])
+    uv = v[:, :2].copy()
+    if kind == "mirrored":
+        uv[:, 0] = np.abs(uv[:, 0] - nx / 2)
+    elif kind == "noisy uv":
+        uv = rng.normal(size=uv.shape).astype(np.float32)
+    elif kind == "zero uv area":
+        uv = np.round(uv / 2) * 2
+    elif kind == "degenerate":
+        tri = tri.copy()
+        k = rng.integers(0, len(tri), size=len(tri) // 5)
+        tri[k, 1] = tri[k, 0]
+    elif kind == "nan normal":
+        n[rng.integers(len(n), size=2)] = np.nan
+    elif kind == "huge":
+        v *= np.float32(1e19)  # squared lengths overflow float32
+    t = tri.reshape(-1)
+    return v[t], n[t], uv[t].astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def reference_c(tmp_path_factory):
+    exe = mikktspace_c.build(tmp_path_factory.mktemp("mikktspace-c"))
+    if exe is None:
+        pytest.skip("no C compiler or no ../shared/peers/mikktspace-c")
+    return exe
+
+
+@pytest.mark.parametrize("kind", ["plain", "mirrored", "noisy uv", "zero uv area", "degenerate",
+                                  "nan normal", "huge"])
+def test_kernel_matches_the_reference_c_corner_by_corner(kind, reference_c):
+    rng = np.random.default_rng(len(kind))
+    for _ in range(12):
+        p, n, uv = _mesh(rng, kind)
+        ref, _ = mikktspace_c.run(reference_c, p, n, uv)
+        r = mk.generate(p, n, uv)
+        ours = np.c_[r.tangent, np.where(r.orient, -1.0, 1.0)].astype(np.float32)
+        both = np.isfinite(ref).all(1)
+        np.testing.assert_array_equal(ours[both, 3], ref[both, 3])
+        np.testing.assert_allclose(ours[both, :3], ref[both, :3], atol=1e-5)
+        # Where the reference's frame is NaN (NaN normals), ours reports nothing.
+        assert not r.valid[~both].any()
+
+
+def test_jit_without_a_cache_location_still_compiles():
+    # A function with no source file has no cache location, as a read-only install has none.
+    ns: dict = {}
+    exec("def add_one(x):\n    return x + 1\n", ns)  # noqa: S102
+    assert mk._jit(ns["add_one"])(41) == 42
+
+
+def test_cli_start_up_does_not_load_numba():
+    code = "import sys, cooker.cli; sys.exit('numba' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(REPO_ROOT)).returncode == 0

@@ -19,6 +19,8 @@ Modules:
 * `metrics`: error measures (angle between vectors, tangents against a reference).
 * `tangent_oracle`: the files of the reference MikkTSpace output and how to line them up with
   the corpus.
+* `mikktspace_c`: the reference MikkTSpace in C from the shared folder, built with the system
+  compiler and run on unwelded corners (tests compare with it, the benchmark times it).
 * `fuzz`: the mutation fuzzer run by `make fuzz` (`python -m tests.support.fuzz`).
 * `scenes`: editable tables of a cooked file, seed scenes, and the verdicts of `runtime.open`,
   `validate` and `inspect` on one file, with the rule by which they must agree.
