@@ -10,6 +10,7 @@ per asset in the jobs' order (sorted by output), identical between equal runs bu
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -234,11 +235,18 @@ class Progress:
         if not quiet and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="asset", dynamic_ncols=True, file=sys.stderr)
+            # A terminal reporting no size (some ptys) would hide the bar: assume 80x24.
+            try:
+                sized = os.get_terminal_size(sys.stderr.fileno()).columns > 0
+            except OSError:
+                sized = False
+            self.bar = tqdm(total=total, unit="asset", file=sys.stderr, dynamic_ncols=sized,
+                            ncols=None if sized else 80, nrows=None if sized else 24)
 
     def update(self, result: JobResult) -> None:
         self.done += 1
-        self.counts["failed" if result.failed else "ok"] += result.status == "ok" or result.failed
+        if result.failed or result.status == "ok":
+            self.counts["failed" if result.failed else "ok"] += 1
         self.counts["hit"] += result.cache == "hit"
         line = self._line(result)
         if self.bar is not None:

@@ -499,3 +499,42 @@ def test_the_cli_module_imports_no_stage_numpy_or_validator() -> None:
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=REPO_ROOT, check=True)
     assert proc.stdout.strip() == "[]"
+
+
+# --------------------------------------------------------------------------- progress
+
+
+def test_a_log_gets_one_line_per_asset_and_quiet_prints_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    asset_tree(tmp_path / "src", 3)
+    assert _build(tmp_path / "src", "--out-dir", tmp_path / "a", "-j", "1") == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 and all(" ok miss " in line for line in lines[:3])
+    assert lines[3].startswith("built 3/3 assets")
+    assert _build(tmp_path / "src", "--out-dir", tmp_path / "b", "-j", "1", "-q") == 0
+    assert capsys.readouterr() == ("", "")
+
+
+def test_a_terminal_gets_a_live_bar_with_counts_throughput_and_eta(tmp_path: Path) -> None:
+    import pty
+
+    asset_tree(tmp_path / "src", 3)
+    master, slave = pty.openpty()  # reports no size, as some ptys do
+    proc = subprocess.run([sys.executable, "-m", "cooker.cli", "build", str(tmp_path / "src"),
+                           "--out-dir", str(tmp_path / "out"), "-j", "1"], cwd=REPO_ROOT,
+                          stdout=subprocess.PIPE, stderr=slave, timeout=120)
+    os.close(slave)
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(master)
+    assert proc.returncode == 0
+    text = shown.decode("utf-8", "replace")
+    assert "3/3" in text and "asset/s" in text and "ok=3" in text and "<00:00" in text
+    assert b"ok miss" not in proc.stdout  # the bar replaces the per-asset lines
