@@ -157,8 +157,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
     stats = {
         "ingest": dataclasses.asdict(ingest_stats),
         "traverse": dataclasses.asdict(traversal_stats),
-        "vertices": {k: v for k, v in dataclasses.asdict(parts.vertex_stats).items()
-                     if k != "records"},
+        "vertices": parts.vertex_stats.as_metadata(),
         "weld": dataclasses.asdict(parts.weld_stats),
         "compile": dataclasses.asdict(cstats),
         "prepare": dataclasses.asdict(fixup_stats),  # the fix-ups' key in the file's metadata

@@ -7,12 +7,15 @@ complete and finite whatever the source left out:
 * non-unit normals are normalised (counted); a zero-length normal becomes +Z (counted);
 * missing TEXCOORD_0/1 -> (0, 0);
 * tangents: MikkTSpace (or the fast method) where the options ask for it, else the source TANGENT
-  (xyz normalised, w snapped to +-1), else the orthonormal fallback of `cooker.basis`.
+  (xyz normalised, made orthogonal to the stored normal where it is not, w snapped to +-1), else
+  the orthonormal fallback of `cooker.basis`; a source tangent with no usable direction off its
+  normal (zero, NaN, parallel or antiparallel to it) takes that fallback too.
 The output is unwelded or partly welded; `cooker.weld` merges bitwise-identical vertices next.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -29,6 +32,13 @@ TangentMode = Literal["auto", "always", "never"]
 TangentMethod = Literal["mikktspace", "fast"]
 
 _UNIT_TOLERANCE = 1e-5
+_ORTHOGONAL_TOLERANCE = 1e-5
+"""|cos| between a unit source tangent and its unit normal up to which the tangent is stored as
+authored (docs/FORMAT.md promises orthogonality to this tolerance); past it, Gram-Schmidt."""
+_MIN_PROJECTED = 1e-4
+"""Shortest tangent component off the normal (of a unit tangent) that still has a direction: a
+float32 tangent is exact to ~6e-8 per component, so at 1e-4 its projection is good to ~1e-3 rad;
+below, the direction is rounding noise and the fallback is the honest answer."""
 
 
 @dataclass(frozen=True)
@@ -49,7 +59,24 @@ class VertexStats:
     source_tangent_primitives: int = 0
     fallback_tangent_primitives: int = 0
     tangent_fallback_corners: int = 0
+    reorthogonalized_source_tangents: int = 0
+    """Vertices whose authored tangent was not orthogonal to its normal: projected off it."""
+    source_tangent_fallbacks: int = 0
+    """Vertices whose authored tangent had no direction off its normal: the fallback instead."""
     records: list[dict[str, object]] = field(default_factory=list)
+
+    def as_metadata(self) -> dict[str, int]:
+        """The counts for the file's metadata and `-v`, without the per-primitive records.
+
+        The two source-tangent repair counts appear only where a repair happened: a file of an
+        asset whose tangents need none stays byte-identical to one cooked before they existed
+        (build caches and reproducible builds compare bytes).
+        """
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k != "records"}
+        for key in ("reorthogonalized_source_tangents", "source_tangent_fallbacks"):
+            if not out[key]:
+                del out[key]
+        return out
 
 
 def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: VertexOptions,
@@ -109,9 +136,13 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
         record.update(tangents=options.tangent_method, uv_set=uv_set,
                       fallback_corners=int(tstats.fallback_corners))
     elif tangents is not None:
-        out_tangents = _source_tangents(tangents, normals)
+        out_tangents, projected, fell_back = _source_tangents(tangents, normals)
         stats.source_tangent_primitives += 1
+        stats.reorthogonalized_source_tangents += projected
+        stats.source_tangent_fallbacks += fell_back
         record["tangents"] = "source"
+        if projected or fell_back:
+            record.update(reorthogonalized=projected, fallback_corners=fell_back)
     else:
         out_tangents = orthonormal_tangents(normals)
         stats.fallback_tangent_primitives += 1
@@ -145,14 +176,41 @@ def _unit_normals(normals: np.ndarray, stats: VertexStats) -> np.ndarray:
     return out
 
 
-def _source_tangents(tangents: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Authored tangents: xyz normalised, w snapped to +-1; unusable ones take the fallback."""
-    xyz = tangents[:, :3].astype(np.float64)
-    length = np.linalg.norm(xyz, axis=1)
+def _source_tangents(tangents: np.ndarray, normals: np.ndarray
+                     ) -> tuple[np.ndarray, int, int]:
+    """Authored tangents as docs/FORMAT.md promises them: (tangents, projected, fell back).
+
+    Why: glTF asks for tangents orthogonal to the normal but does not enforce it, and exporters
+    write tangents computed against other normals (before smoothing, before quantisation, or
+    none at all: a tangent equal to the normal). A shader builds its TBN frame from the stored
+    pair, so a non-orthogonal one skews every normal-mapped texel.
+
+    xyz is normalised in float64 (float32 input cannot overflow it) and kept as it is where
+    already orthogonal to the stored unit normal (|cos| <= `_ORTHOGONAL_TOLERANCE`), so such
+    files are unchanged; past the tolerance it is projected off the normal (one Gram-Schmidt
+    step) and renormalised, keeping w. Where nothing usable is left (zero, NaN, parallel or
+    antiparallel to the normal, or off it by less than `_MIN_PROJECTED`) the vertex takes the
+    orthonormal fallback of `cooker.basis` (w = +1), as a zero tangent always did. w is
+    snapped to its sign (NaN: +1).
+    """
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        xyz = tangents[:, :3].astype(np.float64)
+        length = np.linalg.norm(xyz, axis=1)
+        ok = np.isfinite(length) & (length > 0.0)
+        unit = xyz / np.where(ok, length, 1.0)[:, None]
+        n = normals.astype(np.float64)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)  # stored normals are unit, to float32
+        cos = np.sum(unit * n, axis=1)
+        skewed = ok & (np.abs(cos) > _ORTHOGONAL_TOLERANCE)
+        projected = unit[skewed] - n[skewed] * cos[skewed, None]
+        plen = np.linalg.norm(projected, axis=1)
+        usable = plen > _MIN_PROJECTED
+        unit[skewed] = projected / np.where(usable, plen, 1.0)[:, None]
+    fallback = ~ok
+    fallback[np.flatnonzero(skewed)[~usable]] = True
     out = np.empty((tangents.shape[0], 4), dtype=np.float32)
-    ok = length > 0.0
-    out[ok, :3] = (xyz[ok] / length[ok, None]).astype(np.float32)
+    out[:, :3] = unit.astype(np.float32)
     out[:, 3] = np.where(tangents[:, 3] < 0.0, -1.0, 1.0)
-    if not np.all(ok):
-        out[~ok] = orthonormal_tangents(normals[~ok])
-    return out
+    if fallback.any():
+        out[fallback] = orthonormal_tangents(normals[fallback])
+    return out, int(np.count_nonzero(skewed & ~fallback)), int(np.count_nonzero(fallback))
