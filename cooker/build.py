@@ -72,6 +72,22 @@ class _Option:
     default: Any
     choices: tuple[str, ...] = ()
     minimum: float | None = None
+    parse: Callable[[Any], Any] | None = None
+    """Checks and normalizes a value the choices and minimum cannot describe (ValueError)."""
+
+
+def _recover_instances(value: Any) -> str:
+    from .dedup import parse_recover
+
+    text = str(value).strip().lower()
+    parse_recover(text)  # ValueError for anything but off, exact, on or a tolerance
+    return text
+
+
+def _memory(value: Any) -> int:
+    from .validate.config import parse_size
+
+    return parse_size(value)
 
 
 OPTIONS: dict[str, _Option] = {
@@ -87,7 +103,10 @@ OPTIONS: dict[str, _Option] = {
     "atlas_max_chart_iterations": _Option(1, minimum=1),
     "repair": _Option("none", ("none", "basic", "full")),
     "normals": _Option("source", ("source", "flat", "smooth")),
+    "dedup": _Option(True),
+    "recover_instances": _Option("off", parse=_recover_instances),
     "max_elements": _Option(1 << 26, minimum=1),
+    "max_memory": _Option(4 << 30, parse=_memory),
 }
 """The cook options a build accepts (manifest tables, `--set KEY=VALUE`): `cook`'s options with
 underscores, their defaults `cook`'s defaults. Every job carries all of them, filled in."""
@@ -112,6 +131,11 @@ def normalize_options(values: Mapping[str, Any], where: str = "options",
 
 
 def _typed(spec: _Option, value: Any, where: str) -> Any:
+    if spec.parse is not None:
+        try:
+            return spec.parse(value)
+        except (TypeError, ValueError) as exc:
+            raise BuildConfigError(f"{where}: {exc}") from None
     kind = type(spec.default)
     if kind is bool:
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
@@ -140,6 +164,7 @@ def _typed(spec: _Option, value: Any, where: str) -> Any:
 def cook_options(options: Mapping[str, Any], xatlas_cache: str | None = None) -> Any:
     """The `CookOptions` for a job's option dict (imported here: discovery needs no cooker)."""
     from .cook import CookOptions
+    from .dedup import ShareOptions, parse_recover
     from .fixups import FixupOptions
     from .gltf_io import Limits
     from .uv_atlas import AtlasOptions
@@ -157,7 +182,10 @@ def cook_options(options: Mapping[str, Any], xatlas_cache: str | None = None) ->
                        vertex=VertexOptions(tangents=o["tangents"],
                                             tangent_method=o["tangent_method"]),
                        fixups=fixups,
-                       limits=Limits(max_accessor_elements=o["max_elements"]))
+                       limits=Limits(max_accessor_elements=o["max_elements"],
+                                     max_memory=o["max_memory"]),
+                       share=ShareOptions(dedup=o["dedup"],
+                                          recover=parse_recover(o["recover_instances"])))
 
 
 def cook_flags(options: Mapping[str, Any]) -> list[str]:
@@ -168,7 +196,9 @@ def cook_flags(options: Mapping[str, Any]) -> list[str]:
         if value == spec.default:
             continue
         flag = "--" + key.replace("_", "-")
-        if isinstance(spec.default, bool):
+        if key == "dedup":
+            out.append("--no-dedup")
+        elif isinstance(spec.default, bool):
             out.append(flag)
         else:
             out += [flag, str(value)]

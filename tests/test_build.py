@@ -98,6 +98,9 @@ def test_a_manifest_gives_globs_their_options_out_dir_and_naming(tmp_path: Path)
 @pytest.mark.parametrize("text, message", [
     ('[[assets]]\nglob = "*.gltf"\noptions = { order = "zigzag" }\n', "must be one of"),
     ('[[assets]]\nglob = "*.gltf"\noptions = { colour = 1 }\n', "unknown cook option"),
+    ('[[assets]]\nglob = "*.gltf"\noptions = { recover_instances = "maybe" }\n',
+     "recover_instances"),
+    ('[options]\nmax_memory = "4"\n[[assets]]\nglob = "*.gltf"\n', "max_memory"),
     ('out_dir = "o"\n', "at least one entry"),
     ('[[assets]]\nglob = 3\n', "glob string"),
     ('[[assets]]\nglob = "*.gltf"\nspeed = 1\n', "unknown keys"),
