@@ -541,3 +541,18 @@ def test_a_terminal_gets_a_live_bar_with_counts_throughput_and_eta(tmp_path: Pat
     text = shown.decode("utf-8", "replace")
     assert "3/3" in text and "asset/s" in text and "ok=3" in text and "<00:00" in text
     assert b"ok miss" not in proc.stdout  # the bar replaces the per-asset lines
+
+
+def test_every_cook_option_is_a_build_option() -> None:
+    """A manifest or `--set` can say whatever `cook` can; ninja edges pass it back as flags."""
+    from cooker.build import OPTIONS, cook_flags, normalize_options
+    from cooker.cli import cook_cmd
+
+    not_output = {"source", "output", "jobs", "cache_dir", "no_cache", "depfile", "verbose",
+                  "quiet"}
+    renamed = {"no_dedup": "dedup", "recover": "recover_instances"}
+    params = {renamed.get(p.name, p.name) for p in cook_cmd.params} - not_output
+    assert params == set(OPTIONS)
+    flags = {f for f in cook_flags(normalize_options(
+        {"order": "source", "dedup": False, "uv1_overwrite": True})) if f.startswith("--")}
+    assert flags <= {o for p in cook_cmd.params for o in p.opts}
