@@ -126,12 +126,13 @@ def _wrong_for(kind: str) -> list[object]:
 
 
 def _set(meta: dict, pointer: str, value: object) -> None:
-    """Put `value` at `pointer`, ``*`` being the first element of the seed's container."""
+    """Put `value` at `pointer`, ``*`` being the first element of the seed's container; a
+    missing object on the way is created."""
     node: object = meta
     parts = pointer.split("/")[1:]
     for part in parts[:-1]:
-        node = node[0] if isinstance(node, list) else node[next(iter(node)) if part == "*"
-                                                              else part]
+        node = node[0] if isinstance(node, list) else (
+            node[next(iter(node))] if part == "*" else node.setdefault(part, {}))
     last = parts[-1]
     if isinstance(node, list):
         node[0] = value

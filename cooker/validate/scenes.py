@@ -2,9 +2,11 @@
 
 Why so little here: structure, CRCs and every cross-reference are `runtime.checks`' job, the
 one checker the writer and every loader also run, and its `SceneFormatError` carries the stable
-code reported as it is. What remains is what a reader cannot cheaply re-derive and so never
-checks: that each mesh AABB contains its vertices and each instance AABB its transformed mesh
-box (culling and BVH builds rely on both).
+code reported as it is (finite vertices and transforms, DEGENERATE flags that match the
+triangle counts, metadata bounds and types included, so open, validate and inspect agree). What
+remains is what a reader does not re-derive and so never checks: that each mesh AABB contains
+its vertices and each instance AABB its transformed mesh box (culling and BVH builds rely on
+both), a min/max reduction per mesh and eight transformed corners per instance.
 """
 
 from __future__ import annotations
