@@ -295,6 +295,7 @@ def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
     """Render SCENE (.hscene) to a PNG by tracing one ray per pixel on a Vulkan device."""
     from runtime.device import DeviceError
     from runtime.render import RenderError, render
+    from runtime.spirv import ShaderBuildError
 
     try:
         info = render(scene, output, width, height, mode, prefer)  # type: ignore[arg-type]
@@ -304,6 +305,9 @@ def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
     except OutputError as exc:  # the PNG: a bad path, a full disk, or the scene itself
         raise output_error(str(output), exc) from None
     except RenderError as exc:  # a valid scene no float32 camera frames: the input's limit
+        click.echo(f"error: {exc}", err=True)
+        raise click.exceptions.Exit(EXIT_INVALID) from None
+    except ShaderBuildError as exc:  # an installation without SPIR-V or glslang: say the fix
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INVALID) from None
     click.echo(f"{output}: {width}x{height} {mode} on {info['device']}, "

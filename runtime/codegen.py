@@ -4,8 +4,8 @@ Why generated: `runtime.format` defines the file once, as numpy dtypes, enums an
 renderer and the ray tracing shaders need the same layout in their own languages; a copy written
 by hand would drift the day a field moves. Both outputs are emitted from the module's objects
 (field names, offsets, sizes, nested shapes, enum members, constants), checked into the repository
-(`include/hscene.h`, `shaders/hscene.glsl`), and `tests/test_codegen.py` regenerates them and
-fails on any difference.
+(`include/hscene.h`, `runtime/shaders/hscene.glsl`), and `tests/test_codegen.py` regenerates them
+and fails on any difference.
 
 * The C header (`c_header`) holds a C99 struct per record dtype with a static assertion on its
   size and on every field's offset, the enums and flags, the constants, the error codes and a
@@ -37,7 +37,7 @@ from . import format as fmt
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 C_HEADER_PATH = Path("include") / "hscene.h"
-GLSL_INCLUDE_PATH = Path("shaders") / "hscene.glsl"
+GLSL_INCLUDE_PATH = Path("runtime") / "shaders" / "hscene.glsl"
 GLSL_RECORDS = {"GeometryInfo": "GEOMETRY_INFO_DTYPE"}
 """GLSL name -> `runtime.format` dtype of each record the include declares."""
 
@@ -1319,7 +1319,7 @@ def _vertex_floats() -> Iterator[tuple[str, int, int]]:
 
 
 def glsl_include() -> str:
-    """The text of `shaders/hscene.glsl`."""
+    """The text of `runtime/shaders/hscene.glsl`."""
     vertex = fmt.VERTEX_DTYPE
     if vertex.itemsize % 4:
         raise CodegenError("VERTEX_DTYPE is not a whole number of floats")

@@ -1,11 +1,11 @@
-"""The trace pipeline: SPIR-V from `shaders/`, a raygen/miss/closest-hit ray tracing pipeline,
-its shader binding table, and batched `trace`.
+"""The trace pipeline: SPIR-V of `runtime/shaders/`, a raygen/miss/closest-hit ray tracing
+pipeline, its shader binding table, and batched `trace`.
 
-SPIR-V is produced from the GLSL in `shaders/` by `glslangValidator --target-env vulkan1.2` on
-first use and cached under a name that includes the SHA-256 of the sources, so an edited shader
-is never served stale and nothing compiled is committed. The cache directory is
-``$HIMALAYA_SPV_DIR``, else ``build/spv`` of the source tree, else ``~/.cache/himalaya/spv``;
-``python -m runtime.rt_pipeline`` fills it ahead of time (for machines without glslang).
+Which SPIR-V file serves a stage, and compiling it with `glslangValidator --target-env vulkan1.2`
+when none does, is `runtime.spirv`: files are named by the SHA-256 of the sources, so an edited
+shader is never served stale and nothing compiled is committed; a wheel carries them, so glslang
+is needed only where shaders are edited. ``python -m runtime.rt_pipeline [DIR]`` compiles them
+ahead of time (for machines without glslang: point ``$HIMALAYA_SPV_DIR`` at DIR there).
 
 Invariants:
 
@@ -18,32 +18,29 @@ Invariants:
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import sys
-import tempfile
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import format as fmt
 from . import vk
-from .files import write_atomic
+from .spirv import (  # noqa: F401  (the names this module has always offered)
+    ENV_SPV_DIR,
+    GLSLANG_ARGS,
+    INCLUDES,
+    SHADER_DIR,
+    STAGES,
+    ShaderBuildError,
+    compile_all,
+    spirv,
+    spirv_dir,
+)
+from .spirv import main as spirv_main
 
 if TYPE_CHECKING:
     from .device import Device
     from .resources import Buffer, GpuScene
 
-SHADER_DIR = Path(__file__).resolve().parent.parent / "shaders"
-STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
-INCLUDES = ("common.glsl", "hscene.glsl")
-"""Every file a stage `#include`s (hscene.glsl is generated from `runtime.format`): all of them
-are hashed into the SPIR-V cache name, so an edit to any include recompiles."""
-GLSLANG_ARGS = ("--target-env", "vulkan1.2")
-ENV_SPV_DIR = "HIMALAYA_SPV_DIR"
 STAGE_BITS = (vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR, vk.VK_SHADER_STAGE_MISS_BIT_KHR,
               vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR)
 """The stage of each of STAGES."""
@@ -64,57 +61,6 @@ HIT_DTYPE = np.dtype([
 length)."""
 
 FLT_MAX = float(np.finfo(np.float32).max)
-
-
-class ShaderBuildError(RuntimeError):
-    """glslangValidator is missing or rejected a shader."""
-
-
-def spirv_dir() -> Path:
-    env = os.environ.get(ENV_SPV_DIR)
-    if env:
-        return Path(env)
-    repo_build = SHADER_DIR.parent / "build"
-    if (SHADER_DIR.parent / "pyproject.toml").exists():
-        return repo_build / "spv"
-    return Path.home() / ".cache" / "himalaya" / "spv"
-
-
-def _source_hash() -> str:
-    h = hashlib.sha256()
-    h.update(" ".join(GLSLANG_ARGS).encode())
-    for name in (*INCLUDES, *STAGES):
-        h.update(name.encode() + b"\0" + (SHADER_DIR / name).read_bytes())
-    return h.hexdigest()[:16]
-
-
-def spirv(stage: str) -> bytes:
-    """SPIR-V of one stage, compiled with glslangValidator on first use and cached by hash."""
-    digest = _source_hash()
-    out = spirv_dir() / f"{stage}.{digest}.spv"
-    if not out.exists():
-        compile_all(out.parent, digest)
-    return out.read_bytes()
-
-
-def compile_all(out_dir: Path, digest: str | None = None) -> list[Path]:
-    exe = shutil.which("glslangValidator")
-    if exe is None:
-        raise ShaderBuildError("glslangValidator not found (Debian: glslang-tools); or point "
-                               f"{ENV_SPV_DIR} at a folder of precompiled SPIR-V")
-    digest = digest or _source_hash()
-    written = []
-    with tempfile.TemporaryDirectory(prefix="himalaya-spv-") as tmp:
-        for stage in STAGES:
-            compiled = Path(tmp) / f"{stage}.spv"
-            proc = subprocess.run([exe, *GLSLANG_ARGS, "-o", str(compiled),
-                                   str(SHADER_DIR / stage)], capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise ShaderBuildError(f"glslangValidator {stage}:\n{proc.stdout}{proc.stderr}")
-            dst = out_dir / f"{stage}.{digest}.spv"
-            write_atomic(dst, compiled.read_bytes())
-            written.append(dst)
-    return written
 
 
 class TracePipeline:
@@ -380,12 +326,8 @@ class TracePipeline:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m runtime.rt_pipeline [OUT_DIR]``: compile every stage into the SPIR-V cache."""
-    args = sys.argv[1:] if argv is None else argv
-    out = Path(args[0]) if args else spirv_dir()
-    for p in compile_all(out):
-        print(p)
-    return 0
+    """``python -m runtime.rt_pipeline [OUT_DIR]``: compile every stage (`runtime.spirv.main`)."""
+    return spirv_main(argv)
 
 
 if __name__ == "__main__":

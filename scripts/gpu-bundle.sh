@@ -3,7 +3,7 @@
 # but no Vulkan SDK lacks to run the runtime tests and bench_runtime offline:
 #   .gl/              the Vulkan loader, GL libraries and the Khronos validation layer (Debian amd64 .debs);
 #   build/gpu/wheels  Python 3.12 wheels of the dependencies such a machine usually does not hold;
-#   build/spv/        the SPIR-V of shaders/ (such a machine usually has no glslang);
+#   build/spv/        the SPIR-V of runtime/shaders/ (such a machine usually has no glslang);
 #   build/gpu/shared  a transient copy of the corpus beside the checkout (`--clean` deletes it; it is
 #                     never committed).
 # Copy the checkout with those three folders to that machine and run `bash scripts/gpu-run.sh` there.

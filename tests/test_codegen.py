@@ -1,8 +1,8 @@
 """The generated C header and GLSL include are what `runtime.format` says today, and the generator
 refuses a layout it cannot reproduce.
 
-`include/hscene.h` and `shaders/hscene.glsl` are checked in; regenerating them here must give the
-same bytes, so editing a dtype, an enum, a constant or a `SceneCode` without running
+`include/hscene.h` and `runtime/shaders/hscene.glsl` are checked in; regenerating them here must
+give the same bytes, so editing a dtype, an enum, a constant or a `SceneCode` without running
 `make headers` fails. The compiled reader is tested in tests/test_c_reader.py.
 """
 
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime import checks, codegen, rt_pipeline
+from runtime import checks, codegen, rt_pipeline, spirv
 from runtime import format as fmt
 from tests.support.paths import REPO_ROOT
 
@@ -125,15 +125,14 @@ def test_every_include_of_every_stage_is_part_of_the_spirv_hash() -> None:
     assert used == set(rt_pipeline.INCLUDES)
 
 
-def test_editing_the_generated_include_changes_the_spirv_name(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_editing_the_generated_include_changes_the_spirv_name(tmp_path: Path) -> None:
     copy = tmp_path / "shaders"
     shutil.copytree(rt_pipeline.SHADER_DIR, copy)
-    monkeypatch.setattr(rt_pipeline, "SHADER_DIR", copy)
-    before = rt_pipeline._source_hash()
+    before = spirv.source_hash(copy)
+    assert before == spirv.source_hash()
     include = copy / "hscene.glsl"
     include.write_text(include.read_text(encoding="utf-8") + "// edited\n", encoding="utf-8")
-    assert rt_pipeline._source_hash() != before
+    assert spirv.source_hash(copy) != before
 
 
 def test_format_doc_lists_every_c_error_code_with_its_value() -> None:

@@ -1,4 +1,5 @@
-"""The GLSL records in shaders/ are the GPU-side dtypes of runtime/format.py, member for member.
+"""The GLSL records in runtime/shaders/ are the GPU-side dtypes of runtime/format.py, member
+for member.
 
 The shaders are parsed (struct and push-constant blocks, `const uint` vertex constants, the
 `buffer_reference` blocks that index arrays of records), their std430 layout is computed from the
@@ -20,7 +21,7 @@ import pytest
 
 from runtime import format as fmt
 
-SHADERS = Path(__file__).resolve().parents[1] / "shaders"
+SHADERS = Path(__file__).resolve().parents[1] / "runtime" / "shaders"
 RECORDS = {
     "GeometryInfo": fmt.GEOMETRY_INFO_DTYPE,
     "Ray": fmt.RAY_RECORD_DTYPE,
