@@ -20,6 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from runtime import checks
 from runtime import format as fmt
 from runtime.container import build_scene_bytes, encode_metadata
 from runtime.files import check_output, write_output
@@ -178,7 +179,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         K.VERTICES: vertices, K.INDICES: indices, K.MESHES: meshes,
         K.INSTANCES: tables.instances, K.GROUPS: tables.groups, K.GEOMETRIES: tables.geometries,
         K.TLAS_INSTANCES: tables.tlas_instances, K.MATERIALS: materials.table,
-        K.METADATA: encode_metadata(metadata),
+        K.METADATA: _bounded_metadata(doc, metadata),
     }
     flags = int(fmt.HeaderFlags.MORTON_ORDER) if options.order == "morton" else 0
     with timer.stage("write"):
@@ -191,6 +192,21 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
                 raise output_error(os.fspath(output_path), exc) from None
     return data, CookReport(source=str(input_path), file_bytes=len(data), stats=stats,
                             timings=timer.timings, warnings=warnings)
+
+
+def _bounded_metadata(doc: Document, metadata: dict[str, Any]) -> np.ndarray:
+    """The metadata section, refused (E_LIMIT, exit 1) when larger than a reader decodes.
+
+    Why here: it holds a record per primitive and per warning, so it grows with the asset, and
+    past `runtime.checks.MAX_METADATA_BYTES` the writer would refuse the cook's own file, which
+    the CLI reports as a cooker bug (exit 3) although the input is what is too large.
+    """
+    encoded = encode_metadata(metadata)
+    if encoded.size > checks.MAX_METADATA_BYTES:
+        raise doc.error(Code.LIMIT, "/meshes", f"the scene's metadata would be {encoded.size} "
+                        f"bytes (a record per primitive), more than the "
+                        f"{checks.MAX_METADATA_BYTES} a reader decodes")
+    return encoded
 
 
 def _check_output(output_path: str | os.PathLike[str], doc: Document) -> None:

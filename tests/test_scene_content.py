@@ -306,3 +306,16 @@ def test_a_malformed_scene_exits_1_from_inspect_and_render_with_its_code(
                  ["render", str(path), "-o", str(tmp_path / "x.png")]):
         assert main(argv) == EXIT_INVALID, argv
         assert "E_HSCENE_RANGE" in capsys.readouterr().err, argv
+
+
+def test_a_cook_whose_metadata_a_reader_would_refuse_is_a_limit_not_a_bug(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The metadata grows with the asset: past the readers' bound it is E_LIMIT, exit 1."""
+    from cooker.cli import EXIT_INVALID, main
+    from tests.support.gltf import write_quad
+
+    monkeypatch.setattr(checks, "MAX_METADATA_BYTES", 200)
+    out = tmp_path / "out.hscene"
+    assert main(["cook", str(write_quad(tmp_path / "src")), "-o", str(out), "-q"]) == EXIT_INVALID
+    assert "E_LIMIT" in capsys.readouterr().err and not out.exists()
