@@ -77,17 +77,24 @@ cli.add_command(cache_group)
               "angle-weighted where missing; flat: flat everywhere.")
 @click.option("--max-elements", type=click.IntRange(min=1), default=None,
               help="Largest accessor count accepted  [default: the cooker's limit].")
+@click.option("--no-dedup", is_flag=True, help="Give bit-identical meshes a BLAS each "
+              "(default: they share one).")
+@click.option("--recover-instances", "recover", default="off", show_default=True,
+              metavar="off|exact|on|TOL", callback=lambda c, p, v: _recover(v),
+              help="Draw meshes that are another mesh moved, scaled or mirrored as instances "
+              "of it: exact, on (1e-5) or TOL, a fraction of the mesh's diagonal.")
 @click.option("-v", "--verbose", is_flag=True, help="Print per-stage times and statistics.")
 @click.option("-q", "--quiet", is_flag=True, help="Print nothing on success.")
 def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_method: str,
              uv1: str, uv1_overwrite: bool, atlas_resolution: int, atlas_padding: int,
              atlas_texels_per_unit: float, atlas_brute_force: bool,
              atlas_max_chart_iterations: int, jobs: int, cache_dir: Path | None, no_cache: bool,
-             depfile: Path | None,
-             repair: str, normals: str, max_elements: int, verbose: bool, quiet: bool) -> None:
+             depfile: Path | None, repair: str, normals: str, max_elements: int,
+             no_dedup: bool, recover: float | None, verbose: bool, quiet: bool) -> None:
     """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
     from .cache import default_cache_dir as default_cook_cache
     from .cook import CookOptions
+    from .dedup import ShareOptions
     from .fixups import FixupOptions
     from .gltf_io import Limits
     from .uv_atlas import AtlasOptions, default_cache_dir
@@ -107,6 +114,7 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
                           vertex=VertexOptions(tangents=tangents,  # type: ignore[arg-type]
                                                tangent_method=tangent_method),  # type: ignore
                           fixups=prep, limits=Limits(max_accessor_elements=max_elements),
+                          share=ShareOptions(dedup=not no_dedup, recover=recover),
                           progress=not quiet)
     try:
         report, _ = cached_cook(source, output, options,
@@ -121,6 +129,10 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
     for w in report.warnings:
         click.echo(f"warning: {source}: {w}", err=True)
+    _print_report(report, source, output, verbose, quiet)
+
+
+def _print_report(report: Any, source: Path, output: Path, verbose: bool, quiet: bool) -> None:
     if verbose:
         total = sum(report.timings.values())
         click.echo(f"{source} -> {output}: {report.file_bytes} bytes in {total * 1000:.1f} ms")
@@ -130,6 +142,53 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
             click.echo(f"  [{stage}] " + ", ".join(f"{k}={_brief(v)}" for k, v in values.items()))
     elif not quiet:
         click.echo(f"{output}: {report.file_bytes} bytes")
+
+
+def _recover(value: str) -> float | None:
+    from .dedup import parse_recover
+
+    try:
+        return parse_recover(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: use off, exact, on or a tolerance >= 0") from None
+
+
+@cli.command("compile")
+@click.argument("level", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Output .hscene path (written atomically, only if the whole level compiles).")
+@click.option("--order", type=click.Choice(["morton", "source"]), default="morton",
+              show_default=True, help="Triangle and TLAS instance order.")
+@click.option("--tangents", type=click.Choice(["auto", "always", "never"]), default="auto",
+              show_default=True, help="Every asset's tangents (an asset's options override).")
+@click.option("--tangent-method", type=click.Choice(["mikktspace", "fast"]),
+              default="mikktspace", show_default=True, help="As for cook.")
+@click.option("--no-dedup", is_flag=True, help="Give bit-identical meshes a BLAS each.")
+@click.option("--recover-instances", "recover", default="off", show_default=True,
+              metavar="off|exact|on|TOL", callback=lambda c, p, v: _recover(v),
+              help="As for cook, across every asset of the level.")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Cook cache the assets are served from and stored in (default: "
+              "$XDG_CACHE_HOME/himalaya/cook).")
+@click.option("--no-cache", is_flag=True, help="Cook every asset in memory.")
+@click.option("-v", "--verbose", is_flag=True, help="Print per-stage times and statistics.")
+@click.option("-q", "--quiet", is_flag=True, help="Print nothing on success.")
+def compile_cmd(level: Path, output: Path, order: str, tangents: str, tangent_method: str,
+                no_dedup: bool, recover: float | None, cache_dir: Path | None, no_cache: bool,
+                verbose: bool, quiet: bool) -> None:
+    """Compile LEVEL (.toml, or .json) with every asset it places into OUTPUT (.hscene)."""
+    from .cache import default_cache_dir as default_cook_cache
+    from .dedup import ShareOptions
+    from .level import LevelOptions, compile_level
+
+    options = LevelOptions(cook={"order": order, "tangents": tangents,
+                                 "tangent_method": tangent_method},
+                           share=ShareOptions(dedup=not no_dedup, recover=recover),
+                           cache_dir=None if no_cache else (cache_dir or default_cook_cache()))
+    _, report = compile_level(level, output, options)
+    for w in report.warnings:
+        click.echo(f"warning: {_printable(str(level))}: {w}", err=True)
+    _print_report(report, level, output, verbose, quiet)
 
 
 def _brief(value: object) -> str:
@@ -153,7 +212,8 @@ def inspect_cmd(scene: Path, as_json: bool) -> None:
     click.echo(f"{_printable(str(scene))}  (format v{summary['format_version']}, "
                f"{summary['file_bytes']} bytes, source {_printable(str(summary['source']))})")
     for key in ("vertices", "indices", "triangles", "meshes", "instances", "blas_groups",
-                "geometries", "tlas_instances", "tlas_duplicates_dropped", "materials",
+                "geometries", "tlas_instances", "tlas_duplicates_dropped",
+                "dedup_groups_merged", "dedup_bytes_saved", "recovered_instances", "materials",
                 "skipped_primitives", "dropped_degenerate_triangles", "flat_normal_primitives"):
         click.echo(f"  {key:<30} {summary[key]}")
     click.echo(f"  {'tangents':<30} {summary['tangents']}")
@@ -209,6 +269,8 @@ def inspect_summary(path: Path) -> dict[str, Any]:
             "tangents": kinds,
             "order": s.metadata.get("options", {}).get("order"),
             "atlases": stats.get("prepare", {}).get("atlases", {}),
+            **{key: int(stats.get("share", {}).get(key, 0))
+               for key in ("dedup_groups_merged", "dedup_bytes_saved", "recovered_instances")},
         }
 
 

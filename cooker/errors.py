@@ -32,6 +32,11 @@ class Code(str, enum.Enum):
     UNSUPPORTED_EXTENSION = "E_UNSUPPORTED_EXTENSION"  # extensionsRequired names one we lack
     LIMIT = "E_LIMIT"  # a declared size exceeds the configured limit
     OUTPUT_IS_INPUT = "E_OUTPUT_IS_INPUT"  # the output names a file the run reads
+    LEVEL_SYNTAX = "E_LEVEL_SYNTAX"  # a level file is not valid TOML (or JSON for .json)
+    LEVEL_SCHEMA = "E_LEVEL_SCHEMA"  # a level entry has the wrong type, or a missing/unknown key
+    LEVEL_ASSET = "E_LEVEL_ASSET"  # a placement names an asset the level does not define
+    LEVEL_TRANSFORM = "E_LEVEL_TRANSFORM"  # a placement transform: NaN, singular, not affine
+    LEVEL_CYCLE = "E_LEVEL_CYCLE"  # a level includes itself, directly or through others
 
 
 class CookError(Exception):
