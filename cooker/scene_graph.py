@@ -205,33 +205,46 @@ def _check_worlds(doc: Document, node_arr: np.ndarray, world_arr: np.ndarray) ->
 
 
 def _local_matrices(doc: Document) -> np.ndarray:
+    """(N, 4, 4) local matrices of every node: `matrix` (column-major in the JSON) or T @ R @ S.
+
+    The JSON values are read per node (they are Python objects), the matrices computed in one
+    vectorized pass: per node, numpy's call overhead made 4M nodes take minutes."""
     nodes = doc.gltf.nodes or []
-    out = np.tile(np.eye(4), (len(nodes), 1, 1))
-    for i, node in enumerate(nodes):  # per node, not per vertex: node counts are small
+    n = len(nodes)
+    t, r, s = np.zeros((n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.ones((n, 3))
+    given: list[int] = []
+    matrices: list[np.ndarray] = []
+    for i, node in enumerate(nodes):  # per node, not per vertex
         ptr = f"/nodes/{i}"
         if node.matrix is not None:
-            m = _floats(doc, node.matrix, 16, f"{ptr}/matrix")
-            out[i] = m.reshape(4, 4).T  # JSON is column-major
-        else:
-            t = _floats(doc, node.translation, 3, f"{ptr}/translation", (0.0, 0.0, 0.0))
-            r = _floats(doc, node.rotation, 4, f"{ptr}/rotation", (0.0, 0.0, 0.0, 1.0),
-                        bound=1.0)  # the spec's range of a unit quaternion's components
-            s = _floats(doc, node.scale, 3, f"{ptr}/scale", (1.0, 1.0, 1.0))
-            out[i] = trs_matrices(t[None], r[None], s[None])[0]
+            given.append(i)
+            matrices.append(_floats(doc, node.matrix, 16, f"{ptr}/matrix"))
+            continue
+        if node.translation is not None:
+            t[i] = _floats(doc, node.translation, 3, f"{ptr}/translation")
+        if node.rotation is not None:  # the spec's range of a unit quaternion's components
+            r[i] = _floats(doc, node.rotation, 4, f"{ptr}/rotation", bound=1.0)
+        if node.scale is not None:
+            s[i] = _floats(doc, node.scale, 3, f"{ptr}/scale")
+    out = trs_matrices(t, r, s)
+    if given:
+        out[given] = np.stack(matrices).reshape(-1, 4, 4).transpose(0, 2, 1)  # column-major
     return out
 
 
 def _floats(doc: Document, value: object, n: int, ptr: str,
-            default: tuple[float, ...] | None = None,
             bound: float = float(np.finfo(np.float32).max)) -> np.ndarray:
     """`n` JSON numbers, each finite (E_NON_FINITE) and within [-bound, bound] (E_SCHEMA; the
     default bound is float32's range: an integer of 400 digits must not reach numpy)."""
-    if value is None:
-        if default is None:
-            raise doc.error(Code.SCHEMA, ptr, "missing")
-        return np.asarray(default, dtype=np.float64)
     if not isinstance(value, list | tuple) or len(value) != n:
         raise doc.error(Code.SCHEMA, ptr, f"must be an array of {n} numbers")
+    if all(type(v) is float or type(v) is int for v in value):
+        try:  # the common case, checked as a whole; the element loop below names the culprit
+            arr = np.array(value, dtype=np.float64)
+        except OverflowError:  # an integer past float64
+            arr = None
+        if arr is not None and bool(np.all(np.abs(arr) <= bound)):  # NaN compares False
+            return arr
     return np.array([json_number(doc, v, f"{ptr}/{k}", -bound, bound)
                      for k, v in enumerate(value)], dtype=np.float64)
 
