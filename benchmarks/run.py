@@ -1,8 +1,10 @@
 """`make bench`: run every benchmarks/bench_*.py and collect their results under build/bench/.
 
 Benchmarks measure and chart; they assert nothing (tests do that). Each module exposes
-`run(out_dir: Path, quick: bool) -> dict`, writes its own JSON and PNG charts into `out_dir`, and
-returns a summary that lands in `build/bench/summary.json`.
+`run(out_dir: Path, quick: bool) -> dict`, writes its own JSON and PNG charts into `out_dir`
+(`NAME.json` with `NAME.png` or `NAME_*.png`, which is how the report finds them), and returns a
+summary that lands in `build/bench/summary.json`. Then `environment.json` (the machine, the
+peers' versions) and `index.html`, one page of every chart and table (`benchmarks.report`).
 """
 
 from __future__ import annotations
@@ -11,13 +13,13 @@ import argparse
 import importlib
 import json
 import pkgutil
-import platform
 import sys
 import time
 import traceback
 from pathlib import Path
 
 import benchmarks
+from benchmarks import report
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,8 +33,9 @@ def main(argv: list[str] | None = None) -> int:
                    if m.name.startswith("bench_"))
     if args.only:
         names = [n for n in names if n.removeprefix("bench_") in args.only]
-    summary: dict[str, object] = {"machine": platform.platform(), "python": sys.version.split()[0],
-                                  "quick": args.quick, "benches": {}}
+    env = report.environment()
+    (args.out / "environment.json").write_text(json.dumps(env, indent=2, sort_keys=True))
+    summary: dict[str, object] = {"machine": env["machine"], "quick": args.quick, "benches": {}}
     failed = []
     for name in names:
         print(f"== {name}", flush=True)
@@ -47,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
                                     "result": result}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True,
                                                       default=str))
-    print(f"wrote {args.out / 'summary.json'}" + (f"; failed: {failed}" if failed else ""))
+    print(f"wrote {args.out / 'summary.json'}, {report.write_report(args.out, env)}"
+          + (f"; failed: {failed}" if failed else ""))
     return 1 if failed else 0
 
 
