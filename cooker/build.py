@@ -49,8 +49,11 @@ from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from runtime import format as fmt
+from runtime.files import read_regular
 
 SOURCE_SUFFIXES = (".gltf", ".glb")
+MAX_MANIFEST_BYTES = 16 << 20
+"""A manifest lists assets and options; the bound keeps a FIFO or a device from stalling a build."""
 Status = Literal["ok", "failed", "error", "skipped"]
 CacheUse = Literal["hit", "miss", "off"]
 E_INTERNAL = "E_INTERNAL"
@@ -313,8 +316,11 @@ def _run(job: Job, cache_dir: str | None) -> JobResult:
     data, report = cook(job.source, job.output, cook_options(job.options, xatlas))
     triangles = cache.triangle_count(data)
     if key is not None:
-        cache.store(Path(cache_dir), key, data, triangles,  # type: ignore[arg-type]
-                    report.warnings)
+        try:
+            cache.store(Path(cache_dir), key, data, triangles,  # type: ignore[arg-type]
+                        report.warnings)
+        except OSError:
+            pass  # a read-only or full cache costs the next run a cook, never this one
     return JobResult(job.name, job.source, job.output, "ok",
                      cache="miss" if cache_dir is not None else "off",
                      triangles=triangles, output_bytes=len(data),
@@ -607,7 +613,7 @@ def load_manifest(path: str | os.PathLike[str]) -> Manifest:
 
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(read_regular(path, MAX_MANIFEST_BYTES).decode("utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise BuildConfigError(f"{path}: {exc}") from None
     unknown = set(data) - {"out_dir", "naming", "options", "assets"}

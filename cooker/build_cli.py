@@ -60,7 +60,10 @@ def cached_cook(source: Path, output: Path, options: CookOptions, cache_dir: Pat
             return report, "hit"
     data, report = cook(source, output, options)
     if key is not None and cache_dir is not None:
-        cache.store(cache_dir, key, data, cache.triangle_count(data), report.warnings)
+        try:
+            cache.store(cache_dir, key, data, cache.triangle_count(data), report.warnings)
+        except OSError:
+            pass  # a read-only or full cache costs the next run a cook, never this one
     _depfile(depfile, output, inputs if inputs is not None else None, source)
     return report, "miss" if cache_dir is not None else "off"
 

@@ -30,7 +30,6 @@ import functools
 import hashlib
 import json
 import os
-import stat
 import sys
 import time
 from collections.abc import Collection, Iterator, Sequence
@@ -46,7 +45,9 @@ from runtime.files import (
     TEMP_SUFFIX,
     FileId,
     check_output,
+    open_regular,
     read_regular,
+    read_up_to,
     reason,
     write_atomic,
     write_output,
@@ -57,6 +58,9 @@ from . import __version__
 KEY_DOMAIN = b"himalaya-cook cache v1\0"
 ENTRY_SUFFIX = fmt.FILE_EXTENSION
 RECORD_SUFFIX = ".json"
+MAX_RECORD_BYTES = 16 << 20
+"""An entry's record is JSON of a size, a digest and the warnings: far less than this bound,
+which only keeps a damaged or hostile cache folder (a FIFO, a device) from stalling a cook."""
 STALE_TEMP_SECONDS = 3600.0
 """A temporary file older than this is a crashed writer's leftover; prune removes it."""
 
@@ -213,7 +217,7 @@ def lookup(cache_dir: Path, key: str) -> Entry | None:
     """The verified entry for `key`, or None (absent, or found broken and dropped)."""
     blob, record = _paths(cache_dir, key)
     try:
-        meta = json.loads(record.read_bytes())
+        meta = json.loads(read_regular(record, MAX_RECORD_BYTES))  # a FIFO here must not hang
     except FileNotFoundError:
         return None
     except (OSError, ValueError):
@@ -237,11 +241,10 @@ def _verified(blob: Path, meta: Any) -> Entry | None:
             and isinstance(warnings, list) and all(isinstance(w, str) for w in warnings)):
         return None
     try:
-        with open(blob, "rb") as f:
-            st = os.fstat(f.fileno())
-            if not stat.S_ISREG(st.st_mode) or st.st_size != size:
+        with open_regular(blob) as (fd, st):  # never blocks on a FIFO or reads a device
+            if st.st_size != size:
                 return None
-            data = f.read(size + 1)
+            data = read_up_to(fd, size + 1, size)
     except OSError:
         return None
     if len(data) != size or hashlib.sha256(data).hexdigest() != digest:
@@ -381,7 +384,7 @@ def _entry_of(key: str, record: Path, blob: Path, identity: str) -> _Scanned:
     try:
         used = record.stat().st_mtime
         size = blob.stat().st_size + record.stat().st_size
-        stale = json.loads(record.read_bytes()).get("identity") != identity
+        stale = json.loads(read_regular(record, MAX_RECORD_BYTES)).get("identity") != identity
     except (OSError, ValueError, AttributeError):
         used, size, stale = 0.0, 0, True
     return _Scanned(key=key, used=used, size=size, stale=stale)

@@ -143,17 +143,19 @@ def read_regular(path: str | os.PathLike[str], limit: int, *, count: int | None 
         if ids is not None:
             ids.append((st.st_dev, st.st_ino))
         if count is not None:
-            return _read_up_to(fd, min(count, limit), st.st_size)
+            return read_up_to(fd, min(count, limit), st.st_size)
         if st.st_size > limit:
             raise FileTooLarge(path, limit, st.st_size)
-        data = _read_up_to(fd, limit + 1, st.st_size)
+        data = read_up_to(fd, limit + 1, st.st_size)
         if len(data) > limit:
             raise FileTooLarge(path, limit, None)
         return data
 
 
-def _read_up_to(fd: int, most: int, expected: int) -> bytes:
-    """Read until end of file or `most` bytes; one `read` (no copy) when the size is right."""
+def read_up_to(fd: int, most: int, expected: int = 0) -> bytes:
+    """Read `fd` until end of file or `most` bytes, whichever comes first; `expected` (the size
+    `fstat` reported) sizes the first read, so a file of the size it claims takes one `read`
+    and no copy, while a file that lies about its size still costs at most `most` bytes."""
     parts: list[bytes] = []
     total = 0
     want = min(most, expected + 1)

@@ -372,3 +372,29 @@ def test_every_name_the_file_system_allows_works(tmp_path: Path) -> None:
     proc = run_cli("cook", src, "-o", too_long)
     assert proc.returncode == 1 and "E_IO" in proc.stderr and "Traceback" not in proc.stderr
     assert not leftover_temporaries(tmp_path)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev_zero", "symlink_loop"])
+def test_a_build_manifest_that_is_not_a_regular_file_is_a_usage_error(tmp_path: Path,
+                                                                      kind: str) -> None:
+    SPECIAL_ENTRIES[kind](tmp_path / "assets.toml")
+    proc = run_cli("build", "--manifest", tmp_path / "assets.toml")
+    assert proc.returncode == 2 and "assets.toml" in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("part", ["*.json", "*.hscene"])
+@pytest.mark.parametrize("kind", ["fifo", "dev_zero", "directory"])
+def test_a_cook_cache_entry_that_is_not_a_regular_file_is_a_miss(tmp_path: Path, part: str,
+                                                                 kind: str) -> None:
+    """A cache folder is read like any user path: a FIFO or device in it is not waited on."""
+    src = write_quad(tmp_path / "asset")
+    out = tmp_path / "out.hscene"
+    args = ("cook", src, "-o", out, "-q", "--cache-dir", tmp_path / "cache")
+    assert run_cli(*args).returncode == 0
+    (entry,) = (tmp_path / "cache").rglob(part)
+    entry.unlink()
+    SPECIAL_ENTRIES[kind](entry)
+    out.unlink()
+    proc = run_cli(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_bytes() == cook(src, None)[0]
