@@ -328,14 +328,18 @@ def _run(job: Job, cache_dir: str | None) -> JobResult:
 
 
 def _serve(job: Job, cache_dir: Path, key: str, inputs: Any) -> JobResult | None:
-    from runtime.files import identities
+    from runtime.files import OutputError, identities
 
     from . import cache
+    from .errors import output_error
 
     entry = cache.lookup(cache_dir, key)
     if entry is None:
         return None
-    cache.materialize(entry, Path(job.output), protect=identities(inputs.files))
+    try:
+        cache.materialize(entry, Path(job.output), protect=identities(inputs.files))
+    except OutputError as exc:
+        raise output_error(job.output, exc) from None
     return JobResult(job.name, job.source, job.output, "ok", cache="hit",
                      triangles=entry.triangles, output_bytes=len(entry.data),
                      warnings=list(entry.warnings))

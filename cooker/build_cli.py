@@ -52,7 +52,7 @@ def cached_cook(source: Path, output: Path, options: CookOptions, cache_dir: Pat
         t0 = time.perf_counter()
         entry = cache.lookup(cache_dir, key)
         if entry is not None:
-            cache.materialize(entry, output, protect=identities(inputs.files))
+            _materialize(entry, output, identities(inputs.files))
             _depfile(depfile, output, inputs)
             report = CookReport(source=str(source), file_bytes=len(entry.data), stats={},
                                 timings={"cache": time.perf_counter() - t0},
@@ -66,6 +66,19 @@ def cached_cook(source: Path, output: Path, options: CookOptions, cache_dir: Pat
             pass  # a read-only or full cache costs the next run a cook, never this one
     _depfile(depfile, output, inputs if inputs is not None else None, source)
     return report, "miss" if cache_dir is not None else "off"
+
+
+def _materialize(entry: Any, output: Path, protect: set[tuple[int, int]]) -> None:
+    """A hit's output, refused as the cook refuses it (E_OUTPUT_IS_INPUT, E_IO: exit 1)."""
+    from runtime.files import OutputError
+
+    from . import cache
+    from .errors import output_error
+
+    try:
+        cache.materialize(entry, output, protect=protect)
+    except OutputError as exc:
+        raise output_error(str(output), exc) from None
 
 
 def _depfile(depfile: Path | None, output: Path, inputs: Any, source: Path | None = None

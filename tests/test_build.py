@@ -200,10 +200,14 @@ def test_run_job_never_raises_for_unreadable_or_unwritable_jobs(tmp_path: Path) 
     cases = [Job(str(tmp_path / "absent.gltf"), str(tmp_path / "o.hscene"), "absent.gltf"),
              Job(str(src), str(tmp_path / "file" / "o.hscene"), "under-a-file"),
              Job(str(src), str(src.parent / "quad.bin"), "onto-its-buffer")]
-    for cache_dir in (None, str(tmp_path / "cache")):
+    run_job(Job(str(src), str(tmp_path / "fine.hscene"), "fine"), str(tmp_path / "cache"))
+    for cache_dir in (None, str(tmp_path / "cache")):  # with the cache: the hit path refuses
         results = [run_job(j, cache_dir) for j in cases]
         assert [(r.status, r.code) for r in results] == [
             ("failed", "E_IO"), ("failed", "E_IO"), ("failed", "E_OUTPUT_IS_INPUT")]
+    assert (src.parent / "quad.bin").stat().st_size > 0
+    assert main(["cook", str(src), "-o", str(src.parent / "quad.bin"), "-q", "--cache-dir",
+                 str(tmp_path / "cache")]) == 1  # the hit path of `cook` refuses it too
     assert (src.parent / "quad.bin").stat().st_size > 0
 
 
