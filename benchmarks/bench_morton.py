@@ -4,8 +4,9 @@ Each scene is cooked twice, `--order morton` (triangles within each mesh and TLA
 a Z-curve) and `--order source` (the glTF's order), loaded on whatever `runtime.Device()` picks
 (HIMALAYA_DEVICE=lavapipe|gpu overrides) and traced with one camera's rays over its bounds:
 
-* trace ms: one dispatch (submit to fence) of res x res rays, after a warm-up trace;
-* BLAS build ms: the one batched BLAS build submission of `device.load`; TLAS build ms beside it.
+* trace ms: one dispatch (submit to fence) of res x res rays, after a warm-up trace, best of 3;
+* BLAS build ms: the one batched BLAS build submission of `device.load`, best of 3 loads; TLAS
+  build ms beside it.
 
 Scenes: a grid whose triangles an exporter wrote in random order (one mesh), a field of boxes
 whose nodes come in random order (instances), and the corpus' largest models when ../shared is
@@ -29,6 +30,7 @@ from tests.support.paths import CORPUS_DIR
 
 CORPUS_MODELS = ("VirtualCity", "BrainStem", "AntiqueCamera", "Lantern")
 ORDERS = ("source", "morton")
+TRACE_REPEAT_BELOW_S = 2.0
 
 
 def shuffled_grid(path: Path, n: int, seed: int = 0) -> Path:
@@ -82,7 +84,9 @@ def camera_rays(lo: np.ndarray, hi: np.ndarray, res: int) -> tuple[np.ndarray, n
     return np.broadcast_to(eye, d.shape).astype(np.float32), d.astype(np.float32)
 
 
-def measure(device: Any, cooked: Path, res: int) -> dict[str, Any]:
+def measure(device: Any, cooked: Path, res: int, repeat: int = 3) -> dict[str, Any]:
+    """The best of `repeat` loads (BLAS and TLAS build) and of up to `repeat` trace dispatches
+    (one when a dispatch takes over TRACE_REPEAT_BELOW_S): a shared machine's noise is upward."""
     import runtime
 
     scene = runtime.open(cooked)
@@ -90,17 +94,26 @@ def measure(device: Any, cooked: Path, res: int) -> dict[str, Any]:
         lo = scene.instances["aabb_min"].min(0).astype(np.float64)
         hi = scene.instances["aabb_max"].max(0).astype(np.float64)
         rays = camera_rays(lo, hi, res)
+        blas, tlas = [], []
+        for _ in range(repeat - 1):
+            gpu = device.load(scene)
+            blas.append(gpu.stats["times"]["blas_build_s"])
+            tlas.append(gpu.stats["times"]["tlas_build_s"])
+            gpu.close()
         gpu = device.load(scene)
         try:
+            blas.append(gpu.stats["times"]["blas_build_s"])
+            tlas.append(gpu.stats["times"]["tlas_build_s"])
             gpu.trace(rays[0][:1024], rays[1][:1024])  # pipeline and SBT outside the timing
-            t0 = time.perf_counter()
-            hits = gpu.trace(*rays)
-            wall = time.perf_counter() - t0
-            t = gpu.stats["times"]
+            traces, walls = [], []
+            while len(traces) < repeat and (not traces or traces[0] < TRACE_REPEAT_BELOW_S):
+                t0 = time.perf_counter()
+                hits = gpu.trace(*rays)
+                walls.append(time.perf_counter() - t0)
+                traces.append(device.trace_pipeline().last_trace_s)
             return {"triangles": int(gpu.stats["triangles"]), "rays": len(rays[0]),
-                    "trace_ms": device.trace_pipeline().last_trace_s * 1e3,
-                    "trace_call_ms": wall * 1e3, "blas_build_ms": t["blas_build_s"] * 1e3,
-                    "tlas_build_ms": t["tlas_build_s"] * 1e3,
+                    "trace_ms": min(traces) * 1e3, "trace_call_ms": min(walls) * 1e3,
+                    "blas_build_ms": min(blas) * 1e3, "tlas_build_ms": min(tlas) * 1e3,
                     "hit_fraction": float(hits["hit"].mean())}
         finally:
             gpu.close()
