@@ -79,3 +79,31 @@ def test_crc_fixup_makes_a_rewritten_scene_pass_the_checksums(corpus: Path,
     with pytest.raises(runtime.SceneFormatError) as exc:
         runtime.open(path)
     assert "checksum" not in str(exc.value)
+
+
+JSON_VALUE_CASES = 400
+
+
+def test_json_value_mutations_end_in_success_or_coded_error_in_bounded_memory(
+        corpus: Path) -> None:
+    """Every value of the seeds replaced by a huge integer, a lone surrogate, a control
+    character, the wrong type or a huge array: a short fixed batch of `make fuzz`'s
+    `json-values` family. No crash, no timeout, reports that print, workers under 1 GiB."""
+    result = fuzz.fuzz(JSON_VALUE_CASES, seed=1, workers=2, corpus=corpus, time_limit=10.0,
+                       family="json-values")
+    print(result.report())
+    assert result.cases == JSON_VALUE_CASES and result.bad == 0, result.report()
+    # time per case is bounded by the 10 s alarm (a TIMEOUT is `bad`): the slowest cases, 60000
+    # nodes with 20000 accessors through validate and three reports, take ~2 s on an idle core
+    assert 0 < result.peak_rss_bytes < 1 << 30, result.report()
+    codes = {k.split(":", 1)[1] for k in result.outcomes if ":" in k}
+    assert {"ok", "E_SCHEMA", "E_JSON"} <= codes, result.report()
+    assert result.outcomes["report:ok"] > 0
+
+
+def test_json_value_cases_write_integers_json_cannot(corpus: Path, tmp_path: Path) -> None:
+    """The 5000-digit integers reach the file as digits (json.dumps refuses to write them)."""
+    obj = {"a": fuzz.JSON_VALUES[2], "b": ["-" + fuzz.JSON_VALUES[1]], "c": "\ud800"}
+    text = fuzz.dumps_json_values(obj)
+    assert b'"a": ' + b"7" * 5000 + b"," in text and b"-" + b"7" * 400 + b"]" in text
+    assert b'"\\ud800"' in text

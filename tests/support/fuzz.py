@@ -16,11 +16,18 @@ types, deletions, cycles); GLB header and chunk lengths and types; buffer bytes 
 huge values, random words); cooked .hscene bit flips, truncation, and field rewrites with every
 CRC recomputed so that the mutation reaches the structural and range checks behind the CRCs.
 
-The fuzzer cooks with `--max-elements` 2^22: an accessor without a bufferView is legal glTF and
-is zero-filled to its declared count, so under the default 2^28 limit a two-mutation case
-(delete bufferView, raise count) would legitimately allocate gigabytes. That allocation is
-bounded by the limit, not by a missing check; counts with a bufferView are checked against the
-data whatever the limit.
+A second family, `--family json-values`, replaces any value of a seed (scalars, arrays,
+objects, keys) by a hostile one: integers of 25, 400 and 5000 digits, 2^40 and 2^64, values past
+float32, lone surrogates, control and bidirectional characters, every wrong JSON type, arrays of
+tens of thousands of empty objects. A third of its cases validate and render all three reports,
+which must stay UTF-8 encodable, free of control characters (text) and well-formed (JUnit).
+Each run reports the largest worker's peak resident memory.
+
+The fuzzer cooks with `--max-elements` 2^22 and a 1 GiB memory budget: an accessor without a
+bufferView is legal glTF and is zero-filled to its declared count, so under the default limits
+a two-mutation case (delete bufferView, raise count) would legitimately allocate gigabytes.
+That allocation is bounded by the limits, not by a missing check; counts with a bufferView are
+checked against the data whatever the limit.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import math
 import multiprocessing as mp
 import os
 import random
+import re
 import resource
 import shutil
 import signal
@@ -66,6 +74,7 @@ SEEDS = (
 SCENE_SEEDS = ("Box/Box.gltf", "SimpleInstancing/SimpleInstancing.gltf",
                "MeshPrimitiveModes/MeshPrimitiveModes.gltf")
 FUZZ_MAX_ELEMENTS = 1 << 22
+FUZZ_MAX_MEMORY = 1 << 30  # the cook's budget: what it admits must fit the address space below
 ADDRESS_SPACE_LIMIT = 6 << 30
 
 INTERESTING_KEYS = {
@@ -158,6 +167,100 @@ def mutate_json(obj: dict[str, Any], rng: random.Random, n: int) -> str:
         parent[key] = _special_values(rng, parent[key])
         done.append(f"set {'/'.join(map(str, path))}={str(parent[key])[:40]}")
     return "; ".join(done)
+
+
+# --------------------------------------------------------------------------- JSON values
+# The family `json-values`: every value of a seed document, scalar or container, replaced by a
+# value of the wrong type or size. Integers longer than json.dumps can write (Python refuses
+# int -> str past 4300 digits) are placeholders replaced in the text.
+
+_HUGE = "\x00HUGE%d\x00"
+
+
+def _huge_int(digits: int) -> str:
+    return _HUGE % digits
+
+
+JSON_VALUES: tuple[Any, ...] = (
+    _huge_int(25), _huge_int(400), _huge_int(5000), "-" + _huge_int(400), 2 ** 40, 2 ** 64,
+    -(2 ** 63) - 1, 1e39, -1e39, 3.4e38, 1e-45, -0.0, 0.5, "\ud800", "a\udcffb", "\udbff\udbff",
+    "\x1b[31mred\x07\x00", "\u202eevil", "false", "true", "", "OPAQUE", True, False, None, [],
+    [1, 2], [[]], {}, {"a": 1}, [{}] * 3, [_huge_int(400)] * 16, ["\ud800"] * 2,
+)
+
+
+def mutate_json_values(obj: dict[str, Any], rng: random.Random, n: int) -> str:
+    """Replace `n` values (any path: scalars, arrays, objects, array entries) with a hostile
+    value, or blow one top-level array up to many entries; return a description."""
+    done = []
+    for _ in range(n):
+        paths = _paths(obj)
+        if rng.random() < 0.05:
+            key = rng.choice(("nodes", "accessors", "meshes", "materials", "scenes"))
+            obj[key] = [{}] * rng.choice((2000, 20000, 60000))
+            done.append(f"grow /{key}={len(obj[key])}")
+            continue
+        if not paths:
+            break
+        path = rng.choice(paths)
+        parent, key = _get(obj, path[:-1]), path[-1]
+        value = rng.choice(JSON_VALUES)
+        if rng.random() < 0.1 and isinstance(key, str):  # the key itself: a lone surrogate
+            parent[key + rng.choice(("\ud800", "\x1b"))] = parent.pop(key)
+            done.append(f"rekey {'/'.join(map(str, path))}")
+            continue
+        parent[key] = value
+        done.append(f"set {'/'.join(map(str, path))}={ascii(value)[:40]}")
+    return "; ".join(done)
+
+
+def dumps_json_values(obj: dict[str, Any]) -> bytes:
+    """`obj` as JSON text, placeholders replaced by their digits (and lone surrogates written as
+    JSON escapes, which `ensure_ascii` does)."""
+    text = json.dumps(obj)
+    for digits in (25, 400, 5000):
+        for sign in ("", "-"):
+            text = text.replace(json.dumps(sign + _huge_int(digits)), sign + "7" * digits)
+    return text.encode()
+
+
+def make_json_value_case(ws: Workspace, seed: int, case_id: int) -> dict[str, Any]:
+    """One case of the `json-values` family: a seed with 1-3 value mutations, cooked or
+    validated (a third: validate renders all three reports, which must stay printable)."""
+    rng = random.Random(seed * 2_000_003 + case_id)
+    rel = rng.choice(SEEDS)
+    is_glb = rel.endswith(".glb")
+    if is_glb:
+        j, b = split_glb(ws.sources[rel])
+        obj = json.loads(j)
+    else:
+        obj, b = json.loads(ws.sources[rel]), None
+    what = "values " + mutate_json_values(obj, rng, rng.choice([1, 1, 2, 3]))
+    text = dumps_json_values(obj)
+    main = glb_bytes(text, b) if is_glb else text
+    target = "report" if rng.random() < 0.33 else "cook"
+    return {"target": target, "seed": rel, "what": what, "main": main, "buffers": {}}
+
+
+def check_reports(path: Path, limits: Any) -> str:
+    """validate `path` and render text, JSON and JUnit: '' when every report is printable (UTF-8
+    encodable, no control character on a text line, JUnit well-formed XML), else why not."""
+    from xml.etree import ElementTree as ET
+
+    from cooker.validate import RENDERERS, ValidateConfig, validate_file
+
+    config = ValidateConfig(limits=limits, cook=False)
+    rep = validate_file(path, config)
+    internal = [f for f in rep.findings if f.code == "E_INTERNAL"]
+    if internal:
+        return f"E_INTERNAL: {internal[0].message}"
+    text = RENDERERS["text"]([rep], config.fail_on)
+    text.encode("utf-8")
+    if re.search("[\x00-\x09\x0b-\x1f\x7f-\x9f]", text):
+        return "control character in the text report"
+    json.loads(RENDERERS["json"]([rep], config.fail_on))
+    ET.fromstring(RENDERERS["junit"]([rep], config.fail_on).encode("utf-8"))
+    return ""
 
 
 def flip_bits(data: bytes, rng: random.Random, n: int) -> bytes:
@@ -325,17 +428,17 @@ def make_case(ws: Workspace, seed: int, case_id: int) -> dict[str, Any]:
     return {"target": target, "seed": rel, "what": what, "main": main, "buffers": buffers}
 
 
-def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0
-             ) -> tuple[str, float, str]:
+def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0,
+             family: str = "mixed") -> tuple[str, float, str]:
     """(outcome, seconds, detail). Outcomes: '<target>:ok', '<target>:<code>', 'CRASH ...',
-    'TIMEOUT ...'. Detail is the traceback for crashes."""
+    'TIMEOUT ...'. Detail is the traceback for crashes. `family` picks the case maker."""
     import runtime
     from cooker.cook import CookOptions, cook
     from cooker.errors import CookError
     from cooker.gltf_io import Limits
     from cooker.validate import ValidateConfig, validate_file
 
-    case = make_case(ws, seed, case_id)
+    case = FAMILIES[family](ws, seed, case_id)
     rel = case["seed"]
     folder = ws.root / Path(rel).parent
     suffix = ".hscene" if case["target"] == "open" else Path(rel).suffix
@@ -343,7 +446,7 @@ def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0
     path.write_bytes(case["main"])
     for uri, data in case["buffers"].items():
         (folder / uri).write_bytes(data)
-    limits = Limits(max_accessor_elements=FUZZ_MAX_ELEMENTS)
+    limits = Limits(max_accessor_elements=FUZZ_MAX_ELEMENTS, max_memory=FUZZ_MAX_MEMORY)
     t0 = time.perf_counter()
     detail = ""
     signal.setitimer(signal.ITIMER_REAL, time_limit)
@@ -352,6 +455,9 @@ def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0
             with runtime.open(path):
                 pass
             outcome = "open:ok"
+        elif case["target"] == "report":
+            why = check_reports(path, limits)
+            outcome, detail = ("CRASH report", why) if why else ("report:ok", "")
         elif case["target"] == "validate":
             rep = validate_file(path, ValidateConfig(limits=limits, cook=False))
             internal = [f for f in rep.findings if f.code == "E_INTERNAL"]
@@ -394,10 +500,13 @@ def run_case(ws: Workspace, seed: int, case_id: int, time_limit: float = 10.0
     return outcome, seconds, detail
 
 
-def _worker_run(args: tuple[int, list[int]]) -> list[tuple[int, str, float, str]]:
-    seed, ids = args
+def _worker_run(args: tuple[int, list[int], str]) -> tuple[list[tuple[int, str, float, str]],
+                                                             int]:
+    """A chunk's results and the worker's peak resident bytes so far."""
+    seed, ids, family = args
     assert _WS is not None
-    return [(i, *run_case(_WS, seed, i, _WS_TIME[0])) for i in ids]
+    out = [(i, *run_case(_WS, seed, i, _WS_TIME[0], family)) for i in ids]
+    return out, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 @dataclass
@@ -408,6 +517,7 @@ class FuzzResult:
     slowest_case: int
     failures: list[tuple[int, str, str]]  # (case id, outcome, detail)
     seconds: float
+    peak_rss_bytes: int = 0  # the largest worker's peak resident memory
 
     @property
     def bad(self) -> int:
@@ -415,7 +525,8 @@ class FuzzResult:
 
     def report(self) -> str:
         lines = [f"{self.cases} cases in {self.seconds:.1f} s, slowest case {self.slowest_case}"
-                 f" {self.max_seconds * 1000:.0f} ms, {self.bad} crashes/timeouts"]
+                 f" {self.max_seconds * 1000:.0f} ms, {self.bad} crashes/timeouts, peak "
+                 f"worker memory {self.peak_rss_bytes >> 20} MiB"]
         for k, n in sorted(self.outcomes.items(), key=lambda kv: (-kv[1], kv[0])):
             lines.append(f"  {n:8d}  {k}")
         for cid, outcome, detail in self.failures[:10]:
@@ -425,17 +536,20 @@ class FuzzResult:
 
 
 def fuzz(cases: int, *, seed: int = 1, workers: int = 2, corpus: Path = DEFAULT_CORPUS,
-         time_limit: float = 10.0, chunk: int = 200) -> FuzzResult:
+         time_limit: float = 10.0, chunk: int = 200, family: str = "mixed") -> FuzzResult:
     t0 = time.perf_counter()
+    peak = 0
     outcomes: collections.Counter = collections.Counter()
     failures: list[tuple[int, str, str]] = []
     worst, worst_id = 0.0, -1
     with tempfile.TemporaryDirectory(prefix="hfuzz") as tmp:
-        jobs = [(seed, list(range(s, min(s + chunk, cases)))) for s in range(0, cases, chunk)]
+        jobs = [(seed, list(range(s, min(s + chunk, cases))), family)
+                for s in range(0, cases, chunk)]
         ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
         with ctx.Pool(workers, initializer=_init_worker,
                       initargs=(str(corpus), tmp, time_limit)) as pool:
-            for batch in pool.imap_unordered(_worker_run, jobs):
+            for batch, rss in pool.imap_unordered(_worker_run, jobs):
+                peak = max(peak, rss)
                 for cid, outcome, secs, detail in batch:
                     outcomes[outcome] += 1
                     if secs > worst:
@@ -443,12 +557,19 @@ def fuzz(cases: int, *, seed: int = 1, workers: int = 2, corpus: Path = DEFAULT_
                     if outcome.startswith(("CRASH", "TIMEOUT")):
                         failures.append((cid, outcome, detail))
     failures.sort()
-    return FuzzResult(cases, outcomes, worst, worst_id, failures, time.perf_counter() - t0)
+    return FuzzResult(cases, outcomes, worst, worst_id, failures, time.perf_counter() - t0,
+                      peak)
+
+
+FAMILIES = {"mixed": make_case, "json-values": make_json_value_case}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", type=int, default=10_000)
+    ap.add_argument("--family", choices=sorted(FAMILIES), default="mixed",
+                    help="mixed: bytes, containers and JSON structure; json-values: every "
+                    "value of the wrong type or size")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workers", type=int, default=max(1, min(os.cpu_count() or 1, 8)))
     ap.add_argument("--corpus", type=Path, default=DEFAULT_CORPUS)
@@ -463,16 +584,18 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="hfuzz") as tmp:
             signal.signal(signal.SIGALRM, _on_alarm)
             ws = make_workspace(args.corpus, Path(tmp))
-            case = make_case(ws, args.seed, args.replay)
+            case = FAMILIES[args.family](ws, args.seed, args.replay)
             print(f"case {args.replay}: target {case['target']} seed {case['seed']} "
                   f"{case['what']}")
             if args.dump:
                 args.dump.write_bytes(case["main"])
-            outcome, secs, detail = run_case(ws, args.seed, args.replay, args.time_limit)
+            outcome, secs, detail = run_case(ws, args.seed, args.replay, args.time_limit,
+                                             args.family)
             print(f"{outcome} in {secs * 1000:.1f} ms\n{detail}")
             return 1 if outcome.startswith(("CRASH", "TIMEOUT")) else 0
     result = fuzz(args.cases, seed=args.seed, workers=args.workers, corpus=args.corpus,
-                  time_limit=args.time_limit)
+                  time_limit=args.time_limit,
+                  family=args.family)
     print(result.report())
     return 1 if result.bad else 0
 
