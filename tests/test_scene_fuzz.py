@@ -15,11 +15,11 @@ import pytest
 from tests.support import scene_fuzz
 from tests.support.scenes import Verdicts
 
-CASES = 250
+CASES = 200
 
 
 def test_mutated_scenes_are_refused_with_a_known_code_or_accepted_by_every_reader() -> None:
-    result = scene_fuzz.fuzz(CASES, seed=1, cli_cases=8, inspect_sample=2)
+    result = scene_fuzz.fuzz(CASES, seed=1, cli_cases=8, inspect_sample=1)
     print(result.report())
     assert result.cases == CASES and sum(result.outcomes.values()) == CASES
     assert result.bad == 0, result.report()

@@ -58,8 +58,9 @@ def check_bounds(vertices: np.ndarray, meshes: np.ndarray, instances: np.ndarray
                     locations=first_locations(bad_mesh, "/sections/MESHES", k))
     if instances.shape[0]:
         mid = instances["mesh_id"].astype(np.int64)
-        lo, hi = world_aabbs(meshes["aabb_min"][mid], meshes["aabb_max"][mid],
-                             instances["transform"].astype(np.float64))
+        with np.errstate(over="ignore", invalid="ignore"):  # a box past float32: a finding
+            lo, hi = world_aabbs(meshes["aabb_min"][mid], meshes["aabb_max"][mid],
+                                 instances["transform"].astype(np.float64))
         bad = live[mid] & (np.any(instances["aabb_min"] > lo, axis=1)
                            | np.any(instances["aabb_max"] < hi, axis=1))
         if bad.any():
