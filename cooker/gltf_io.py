@@ -141,7 +141,9 @@ class Document:
 
     @property
     def name(self) -> str:
-        return self.path.name
+        """The file's name as UTF-8 text (the metadata stores it): bytes of a name that is not
+        UTF-8 become U+FFFD instead of surrogates no encoder accepts."""
+        return os.fsencode(self.path.name).decode("utf-8", "replace")
 
     def error(self, code: Code, pointer: str, reason: str) -> CookError:
         return CookError(code, str(self.path), pointer, reason)
@@ -519,6 +521,12 @@ def resolve_inside(doc: Document, uri: str, ptr: str, folder: Path) -> Path:
     leaves `folder`; buffers use it, and validate applies it to image URIs the cook never reads.
     """
     rel = unquote(uri)
+    if not rel.isascii():  # a lone surrogate from a JSON escape names no file
+        try:
+            rel.encode("utf-8")
+        except UnicodeEncodeError:
+            raise doc.error(Code.URI_UNSUPPORTED, ptr, f"{uri!r} is not valid Unicode (a lone "
+                            "surrogate)") from None
     if "://" in uri or ":" in rel.split("/")[0] or rel.startswith(("/", "\\")) or "\x00" in rel:
         raise doc.error(Code.URI_ESCAPE, ptr, f"{uri!r} is not a relative path inside the "
                         "asset folder")
