@@ -26,6 +26,21 @@ EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
 # is the package, whose names load on first use.
 
 
+class _SizeType(click.ParamType):
+    """A byte count with an optional binary unit (`cooker.validate.config.parse_size`)."""
+
+    name = "size"
+
+    def convert(self, value: object, param: click.Parameter | None,
+                ctx: click.Context | None) -> int:
+        from .validate.config import parse_size
+
+        try:
+            return parse_size(value if isinstance(value, int) else str(value))
+        except ValueError as exc:
+            self.fail(str(exc), param, ctx)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="himalaya-cook")
 def cli() -> None:
@@ -77,6 +92,9 @@ cli.add_command(cache_group)
               "angle-weighted where missing; flat: flat everywhere.")
 @click.option("--max-elements", type=click.IntRange(min=1), default=None,
               help="Largest accessor count accepted  [default: the cooker's limit].")
+@click.option("--max-memory", type=_SizeType(), default=None, metavar="SIZE",
+              help="Memory budget the declared work of an asset is charged to before it is "
+              "allocated (e.g. 4G, 512M)  [default: 4G].")
 @click.option("--no-dedup", is_flag=True, help="Give bit-identical meshes a BLAS each "
               "(default: they share one).")
 @click.option("--recover-instances", "recover", default="off", show_default=True,
@@ -90,7 +108,8 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
              atlas_texels_per_unit: float, atlas_brute_force: bool,
              atlas_max_chart_iterations: int, jobs: int, cache_dir: Path | None, no_cache: bool,
              depfile: Path | None, repair: str, normals: str, max_elements: int,
-             no_dedup: bool, recover: float | None, verbose: bool, quiet: bool) -> None:
+             max_memory: int | None, no_dedup: bool, recover: float | None, verbose: bool,
+             quiet: bool) -> None:
     """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
     from .cache import default_cache_dir as default_cook_cache
     from .cook import CookOptions
@@ -113,7 +132,9 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
     options = CookOptions(order=order,  # type: ignore[arg-type]
                           vertex=VertexOptions(tangents=tangents,  # type: ignore[arg-type]
                                                tangent_method=tangent_method),  # type: ignore
-                          fixups=prep, limits=Limits(max_accessor_elements=max_elements),
+                          fixups=prep, limits=Limits(
+                              max_accessor_elements=max_elements,
+                              max_memory=max_memory or Limits.max_memory),
                           share=ShareOptions(dedup=not no_dedup, recover=recover),
                           progress=not quiet)
     try:
@@ -128,20 +149,21 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
                    "it with the file", err=True)
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
     for w in report.warnings:
-        click.echo(f"warning: {source}: {w}", err=True)
+        click.echo(f"warning: {_printable(str(source))}: {_printable(w)}", err=True)
     _print_report(report, source, output, verbose, quiet)
 
 
 def _print_report(report: Any, source: Path, output: Path, verbose: bool, quiet: bool) -> None:
     if verbose:
         total = sum(report.timings.values())
-        click.echo(f"{source} -> {output}: {report.file_bytes} bytes in {total * 1000:.1f} ms")
+        click.echo(f"{_printable(str(source))} -> {_printable(str(output))}: "
+                   f"{report.file_bytes} bytes in {total * 1000:.1f} ms")
         for stage, seconds in report.timings.items():
             click.echo(f"  {stage:<10} {seconds * 1000:9.2f} ms")
         for stage, values in report.stats.items():
             click.echo(f"  [{stage}] " + ", ".join(f"{k}={_brief(v)}" for k, v in values.items()))
     elif not quiet:
-        click.echo(f"{output}: {report.file_bytes} bytes")
+        click.echo(f"{_printable(str(output))}: {report.file_bytes} bytes")
 
 
 def _recover(value: str) -> float | None:
@@ -287,11 +309,14 @@ def inspect_summary(path: Path) -> dict[str, Any]:
               help="JSON or TOML file: ignore, fail_on, limits, cook, max_locations.")
 @click.option("--max-elements", type=click.IntRange(min=1), default=None,
               help="Largest accessor count accepted  [default: the cooker's limit].")
+@click.option("--max-memory", type=_SizeType(), default=None, metavar="SIZE",
+              help="Memory budget the declared work of an asset is charged to before it is "
+              "allocated (e.g. 4G, 512M)  [default: 4G].")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="Write the report to this file instead of stdout.")
 def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
                  ignore: tuple[str, ...], config_path: Path | None, max_elements: int | None,
-                 output: Path | None) -> None:
+                 max_memory: int | None, output: Path | None) -> None:
     """Validate glTF/GLB sources and .hscene files (folders recurse).
 
     Exit 0: clean or only findings below --fail-on; 1: findings at or above it; 2: usage.
@@ -308,7 +333,8 @@ def validate_cmd(paths: tuple[Path, ...], fmt_name: str, fail_on: str | None,
 
     try:
         values = load_config(config_path) if config_path is not None else None
-        config = make_config(values, fail_on=fail_on, ignore=ignore, max_elements=max_elements)
+        config = make_config(values, fail_on=fail_on, ignore=ignore, max_elements=max_elements,
+                             max_memory=max_memory)
         found = collect_files(list(paths))
     except ConfigError as exc:
         raise click.UsageError(str(exc)) from None
