@@ -1,4 +1,11 @@
-"""Per-file results and the three report formats CI consumes: text, JSON and JUnit XML."""
+"""Per-file results and the three report formats CI consumes: text, JSON and JUnit XML.
+
+Every report holds what the input chose to say (file names that are not UTF-8, node names with
+lone surrogates, messages quoting control characters), so each format escapes what it prints:
+text through `printable` (a terminal sees no escape sequence, a UTF-8 log no surrogate), JUnit
+through `xml_safe` (the XML stays well-formed for any input), JSON through `json.dumps`' ASCII
+escapes. A report is always written; printing never fails.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +25,22 @@ def xml_safe(text: str) -> str:
     `<&"` but writes these as they are, and one of them makes the whole report unreadable."""
     return _XML_FORBIDDEN.sub(lambda m: repr(m.group())[1:-1] if ord(m.group()) < 0x100
                               else f"\\u{ord(m.group()):04x}", text)
+
+
+def printable(text: str) -> str:
+    """`text` safe for a terminal and a UTF-8 log: what is not printable (C0 and C1 controls,
+    DEL, lone surrogates, bidirectional and other format characters) as a Python escape, the
+    bytes of a non-UTF-8 file name (surrogate-escaped by the OS layer) as `\\xff`."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else _escape(c) for c in text)
+
+
+def _escape(c: str) -> str:
+    code = ord(c)
+    if 0xDC80 <= code <= 0xDCFF:  # os.fsdecode's surrogateescape of one undecodable byte
+        return f"\\x{code - 0xDC00:02x}"
+    return ascii(c)[1:-1]
 
 
 @dataclass
@@ -50,13 +73,14 @@ def exit_code(reports: list[FileReport], fail_on: Severity) -> int:
 def render_text(reports: list[FileReport], fail_on: Severity) -> str:
     lines = []
     for r in reports:
+        name = printable(r.file)
         if not r.findings:
-            lines.append(f"{r.file}: ok")
+            lines.append(f"{name}: ok")
         for f in r.findings:
             times = f" (x{f.count})" if f.count > 1 else ""
             where = f" at {', '.join(f.locations)}" if f.locations and f.count > 1 else ""
-            lines.append(f"{r.file}:{f.pointer or '/'}: {f.severity.label} {f.code}: "
-                         f"{f.message}{times}{where}")
+            lines.append(printable(f"{name}:{f.pointer or '/'}: {f.severity.label} {f.code}: "
+                                   f"{f.message}{times}{where}"))
     s = summary(reports, fail_on)
     lines.append(f"{s['files']} files, {s['failed']} failed (fail-on {fail_on.label}): "
                  f"{s['error']} errors, {s['warning']} warnings, {s['info']} infos")
@@ -81,16 +105,17 @@ def render_junit(reports: list[FileReport], fail_on: Severity) -> str:
                        time=f"{sum(r.seconds for r in reports):.6f}")
     for r in reports:
         case = ET.SubElement(suite, "testcase", classname=f"himalaya-cook.validate.{r.kind}",
-                             name=r.file, time=f"{r.seconds:.6f}")
+                             name=xml_safe(r.file), time=f"{r.seconds:.6f}")
         for f in r.failing(fail_on):
             fail = ET.SubElement(case, "failure", type=f.code,
-                                 message=f"{f.code} at {f.pointer or '/'}: {f.message}")
-            fail.text = json.dumps(f.to_dict(), sort_keys=True)
+                                 message=xml_safe(f"{f.code} at {f.pointer or '/'}: "
+                                                  f"{f.message}"))
+            fail.text = json.dumps(f.to_dict(), sort_keys=True)  # ASCII: always valid XML
         rest = [f for f in r.findings if f.severity < fail_on]
         if rest:
-            ET.SubElement(case, "system-out").text = "\n".join(
+            ET.SubElement(case, "system-out").text = xml_safe("\n".join(
                 f"{f.severity.label} {f.code} at {f.pointer or '/'}: {f.message} (x{f.count})"
-                for f in rest)
+                for f in rest))
     root = ET.Element("testsuites", tests=str(s["files"]), failures=str(s["failed"]))
     root.append(suite)
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode")
