@@ -374,32 +374,49 @@ def _report_output(output: Path, protect: set[FileId], data: bytes | None = None
               help="Output .png path.")
 @click.option("--width", type=click.IntRange(min=1, max=16384), default=640, show_default=True)
 @click.option("--height", type=click.IntRange(min=1, max=16384), default=480, show_default=True)
-@click.option("--mode", type=click.Choice(["normals", "ids"]), default="normals",
-              show_default=True, help="Shading normals, or a colour per (instance, geometry).")
+@click.option("--mode", type=click.Choice(["normals", "ids", "depth"]), default="normals",
+              show_default=True, help="Shading normals, a colour per (instance, geometry), or "
+              "the hit distance (white nearest, dark grey farthest, misses black).")
+@click.option("--eye", metavar="X,Y,Z", help="Camera position  [default: fitted to the scene].")
+@click.option("--target", metavar="X,Y,Z",
+              help="Point the camera looks at  [default: the default camera's].")
+@click.option("--up", metavar="X,Y,Z", help="Which way is up in the picture  [default: +Y].")
+@click.option("--fov", metavar="DEG", help="Vertical field of view in degrees, in "
+              "(0, 180)  [default: 40].")
 @click.option("--device", "prefer", type=click.Choice(["auto", "lavapipe", "gpu"]),
               default="auto", show_default=True, help="Vulkan device (HIMALAYA_DEVICE overrides).")
-def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str,
-               prefer: str) -> None:
-    """Render SCENE (.hscene) to a PNG by tracing one ray per pixel on a Vulkan device."""
+def render_cmd(scene: Path, output: Path, width: int, height: int, mode: str, eye: str | None,
+               target: str | None, up: str | None, fov: str | None, prefer: str) -> None:
+    """Render SCENE (.hscene) to a PNG by tracing one ray per pixel on a Vulkan device.
+
+    The default camera looks at the scene's bounds from a three-quarter view above; where that
+    view would see mostly the back of surfaces (a sky dome, a room), it moves inside, looking
+    along -Z at the centre of the rest (README, `render`). The camera used is printed as
+    options that give it again.
+    """
     from runtime.device import DeviceError
-    from runtime.render import RenderError, render
+    from runtime.render import CameraError, RenderError, View, render
     from runtime.spirv import ShaderBuildError
 
     try:
-        info = render(scene, output, width, height, mode, prefer)  # type: ignore[arg-type]
+        view = View.parse(eye, target, up, fov)
+        info = render(scene, output, width, height, mode, prefer, view)  # type: ignore[arg-type]
+    except CameraError as exc:  # options that make no camera: a usage error
+        raise click.UsageError(str(exc)) from None
     except DeviceError as exc:
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
-    except OutputError as exc:  # the PNG: a bad path, a full disk, or the scene itself
-        raise output_error(str(output), exc) from None
     except RenderError as exc:  # a valid scene no float32 camera frames: the input's limit
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INVALID) from None
     except ShaderBuildError as exc:  # an installation without SPIR-V or glslang: say the fix
         click.echo(f"error: {exc}", err=True)
         raise click.exceptions.Exit(EXIT_INVALID) from None
+    except OutputError as exc:  # the PNG: a bad path, a full disk, or the scene itself
+        raise output_error(str(output), exc) from None
     click.echo(f"{output}: {width}x{height} {mode} on {info['device']}, "
                f"{100 * float(info['hit_fraction']):.1f}% of pixels hit")
+    click.echo(f"camera ({info['view']}): {info['camera'].options()}")  # type: ignore[attr-defined]
 
 
 def main(argv: list[str] | None = None) -> int:

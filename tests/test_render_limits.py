@@ -11,7 +11,6 @@ independent decoder reads; a picture traced in many small tiles equals the one t
 from __future__ import annotations
 
 import tracemalloc
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +22,7 @@ from runtime import render as render_mod
 from runtime import synthetic as syn
 from runtime.container import write_scene
 from runtime.render import BACKGROUND, RenderError, fit_camera, png_chunks
+from tests.support.pictures import decode_png
 
 
 def _scene_at(path: Path, half_extent: float, center: float = 0.0) -> Path:
@@ -72,29 +72,10 @@ def test_png_stream_decodes_to_the_blocks_it_was_given() -> None:
     rng = np.random.default_rng(5)
     img = rng.integers(0, 256, (37, 11, 3), dtype=np.uint8)
     data = b"".join(png_chunks(11, 37, [img[:5], img[5:6], img[6:]]))
-    decoded = _decode_png(data)
+    decoded = decode_png(data)
     assert np.array_equal(decoded, img)
     with pytest.raises(ValueError, match="rows"):
         b"".join(png_chunks(11, 38, [img]))
-
-
-def _decode_png(data: bytes) -> np.ndarray:
-    """An independent minimal decoder (filter 0 only) over every IDAT chunk."""
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, idat, size = 8, b"", (0, 0)
-    while pos < len(data):
-        n = int.from_bytes(data[pos:pos + 4], "big")
-        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + n]
-        assert zlib.crc32(tag + body) == int.from_bytes(data[pos + 8 + n:pos + 12 + n], "big")
-        if tag == b"IHDR":
-            size = (int.from_bytes(body[:4], "big"), int.from_bytes(body[4:8], "big"))
-        elif tag == b"IDAT":
-            idat += body
-        pos += 12 + n
-    w, h = size
-    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + 3 * w)
-    assert not raw[:, 0].any()
-    return raw[:, 1:].reshape(h, w, 3)
 
 
 # --- on a device ------------------------------------------------------------------------------
@@ -116,7 +97,8 @@ def test_largest_resolution_traces_in_bounded_tiles(tmp_path: Path,
     TILE_RAYS rays and together they cover every pixel once, and the peak of traced memory
     stays a few tiles, not the 2^28 * ~150 bytes of one pass. (The trace, the ray generation
     and the shading are stand-ins that cost nothing here, and the PNG is compressed at level
-    1, so that 2^28 pixels take seconds.)"""
+    1, so that 2^28 pixels take seconds. The camera is given, so the default camera's probe
+    adds no trace call.)"""
     _device_or_skip()
     from runtime.resources import GpuScene
     from runtime.rt_pipeline import HIT_DTYPE
@@ -134,7 +116,7 @@ def test_largest_resolution_traces_in_bounded_tiles(tmp_path: Path,
         return (np.broadcast_to(self.eye.astype(np.float32), (n, 3)),
                 np.broadcast_to(self.forward.astype(np.float32), (n, 3)))
 
-    def cheap_shade(hits: np.ndarray, directions: Any, mode: Any) -> np.ndarray:
+    def cheap_shade(hits: np.ndarray, directions: Any, mode: Any, *args: Any) -> np.ndarray:
         return sky[:len(hits)]
 
     monkeypatch.setattr(GpuScene, "trace", fake_trace)
@@ -146,7 +128,7 @@ def test_largest_resolution_traces_in_bounded_tiles(tmp_path: Path,
     tracemalloc.start()
     try:
         code = main(["render", str(scene), "-o", str(out), "--width", "16384", "--height",
-                     "16384", "--device", "lavapipe"])
+                     "16384", "--device", "lavapipe", "--eye", "0,0,5", "--target", "0,0,0"])
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -168,6 +150,6 @@ def test_a_picture_traced_in_small_tiles_equals_one_traced_whole(
     render_mod.render(scene, whole, 40, 30, "ids", prefer="lavapipe")
     monkeypatch.setattr(render_mod, "TILE_RAYS", 97)  # 2 rows of 40 per tile; 15 tiles
     info = render_mod.render(scene, tiled, 40, 30, "ids", prefer="lavapipe")
-    a, b = _decode_png(whole.read_bytes()), _decode_png(tiled.read_bytes())
+    a, b = decode_png(whole.read_bytes()), decode_png(tiled.read_bytes())
     assert np.array_equal(a, b) and 0 < info["hit_fraction"] < 1
     assert np.array_equal(a[0, 0], BACKGROUND) and not np.array_equal(a[15, 20], BACKGROUND)
