@@ -279,18 +279,43 @@ def _build(cls: type, value: Any, ptr: str) -> Any:
         if name not in value:
             continue
         v = value[name]
-        if v is not None:
-            fptr = f"{ptr}/{name}"
-            if kind == "record":
-                v = _build(inner, v, fptr)
-            elif kind == "list":
-                if not isinstance(v, list):
-                    raise _Invalid(Code.SCHEMA, fptr, f"must be an array, got {_json_type(v)}")
-                v = [_build(inner, item, f"{fptr}/{i}") for i, item in enumerate(v)]
-            else:
-                _check_value(kind, v, fptr)
+        if v is None or kind == "any" or _plain_ok(kind, v):
+            pass
+        elif kind == "record":
+            v = _build(inner, v, f"{ptr}/{name}")
+        elif kind == "list":
+            if not isinstance(v, list):
+                raise _Invalid(Code.SCHEMA, f"{ptr}/{name}", f"must be an array, got "
+                               f"{_json_type(v)}")
+            v = [_build(inner, item, f"{ptr}/{name}/{i}") for i, item in enumerate(v)]
+        else:
+            _check_value(kind, v, f"{ptr}/{name}")  # raises: _plain_ok said no
         kwargs[name] = v
     return cls(**kwargs)
+
+
+def _plain_ok(kind: str, v: Any) -> bool:
+    """The common case of `_check_value`, without building a pointer: a value of its kind."""
+    t = type(v)
+    if kind == "int":
+        return t is int and _INT_FIELD_RANGE[0] <= v < _INT_FIELD_RANGE[1]
+    if kind == "float":
+        return (t is float or t is int) and -_FLOAT32_MAX <= v <= _FLOAT32_MAX
+    if kind == "str":
+        return t is str
+    if kind == "bool":
+        return t is bool
+    if kind == "object":
+        return t is dict
+    if kind == "float[]":
+        return t is list and all((type(x) is float or type(x) is int)
+                                 and -_FLOAT32_MAX <= x <= _FLOAT32_MAX for x in v)
+    if kind == "int[]":
+        return t is list and all(type(x) is int and _INT_FIELD_RANGE[0] <= x
+                                 < _INT_FIELD_RANGE[1] for x in v)
+    if kind == "str[]":
+        return t is list and all(type(x) is str for x in v)
+    return False  # records and lists of records: built, not checked here
 
 
 def _check_value(kind: str, v: Any, ptr: str) -> None:
