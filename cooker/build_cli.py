@@ -129,16 +129,22 @@ def _parse_sets(values: Sequence[str]) -> dict[str, str]:
 @click.option("--ninja", "ninja_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write a ninja file cooking these assets (one `cook` edge with a depfile "
                    "per asset) instead of building.")
+@click.option("--scheduler", metavar="tcp://HOST:PORT", default=None,
+              help="Cook on the Dask cluster of this scheduler, one task per asset (needs the "
+                   "'cluster' extra; sources, --out-dir and the cache on shared storage).")
 @click.option("-q", "--quiet", is_flag=True, help="Print nothing but failures.")
 def build_cmd(sources: tuple[str, ...], manifest: Path | None, out_dir: Path | None,
               jobs: int | None, sets: tuple[str, ...], cache_dir: Path | None, no_cache: bool,
               fail_fast: bool, report_path: Path | None, junit_path: Path | None,
-              ninja_path: Path | None, quiet: bool) -> None:
+              ninja_path: Path | None, scheduler: str | None, quiet: bool) -> None:
     """Cook every SOURCE (files, folders recursively, globs) or a --manifest into --out-dir.
 
     A bad asset is reported with its coded error and the others still build. Exit 0: all
     built; 1: an asset failed; 2: usage; 3: an internal error on some asset.
     """
+    if scheduler is not None and (jobs is not None or ninja_path is not None):
+        raise click.UsageError("--scheduler cooks on a cluster's workers: it takes neither "
+                               "--jobs nor --ninja")
     job_list = _jobs(sources, manifest, out_dir, _parse_sets(sets))
     cache_root = None if no_cache else (cache_dir or _default_cache())
     if ninja_path is not None:
@@ -146,7 +152,7 @@ def build_cmd(sources: tuple[str, ...], manifest: Path | None, out_dir: Path | N
         if not quiet:
             click.echo(f"{ninja_path}: {len(job_list)} cook edges")
         return
-    results, seconds = _execute(job_list, jobs, cache_root, fail_fast, quiet)
+    results, seconds = _execute(job_list, jobs, cache_root, fail_fast, quiet, scheduler)
     root = _out_root(job_list, out_dir, manifest)
     if report_path is not None:
         _write_report(report_path, json_report(results, root, seconds))
@@ -199,17 +205,35 @@ def _out_root(job_list: Sequence[Job], out_dir: Path | None, manifest: Path | No
 
 
 def _execute(job_list: list[Job], jobs: int | None, cache_root: Path | None, fail_fast: bool,
-             quiet: bool) -> tuple[list[JobResult], float]:
+             quiet: bool, scheduler: str | None = None) -> tuple[list[JobResult], float]:
     from .build import LocalExecutor, run_jobs
+    from .cluster import ClusterError  # cooker.cluster imports dask only when it connects
 
-    progress = Progress(len(job_list), quiet)
     t0 = time.perf_counter()
+    client = None
+    if scheduler is None:
+        executor: Any = LocalExecutor(jobs)
+    else:
+        from .cluster import DaskExecutor, connect
+
+        try:
+            client = connect(scheduler)
+        except ClusterError as exc:
+            raise click.UsageError(str(exc)) from None
+        executor = DaskExecutor(client)
+    progress = Progress(len(job_list), quiet)
     try:
-        results = run_jobs(job_list, LocalExecutor(jobs),
+        if client is not None:  # before the cache is probed: a refused cluster writes nothing
+            executor.check(job_list, str(cache_root) if cache_root is not None else None)
+        results = run_jobs(job_list, executor,
                            str(cache_root) if cache_root is not None else None,
                            fail_fast=fail_fast, on_result=progress.update)
+    except ClusterError as exc:  # the workers cannot run this build (checked before any cook)
+        raise click.UsageError(str(exc)) from None
     finally:
         progress.close()
+        if client is not None:
+            client.close()
     return results, time.perf_counter() - t0
 
 
