@@ -30,4 +30,6 @@ Modules:
   process, and comparisons of output trees and reports.
 * `files`: hostile file-system entries (FIFO, device links, loops, sockets), the atomic writer's
   leftover temporaries, and a CLI runner with a timeout so that a blocking open fails fast.
+* `pictures`: an independent PNG decoder and the scenes the render tests picture (planes, spheres
+  facing in or out: a sky dome, a room, an object inside them).
 """
