@@ -14,6 +14,7 @@ from __future__ import annotations
 import ast
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -154,10 +155,13 @@ def test_no_cooker_module_but_the_cli_loads_vulkan() -> None:
         assert chain is None, " -> ".join(chain or [])
 
 
-@pytest.mark.skipif(shutil.which("ruff") is None and not (REPO / ".venv/bin/ruff").exists(),
-                    reason="ruff is not installed")
+RUFF = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
+"""ruff beside the interpreter running the tests (the project's venv), else on PATH."""
+
+
+@pytest.mark.skipif(RUFF is None, reason="ruff is not installed")
 def test_ruff_with_the_complexity_rule_is_clean() -> None:
-    ruff = shutil.which("ruff") or str(REPO / ".venv/bin/ruff")
+    ruff = str(RUFF)
     result = subprocess.run([ruff, "check", "--no-cache", "cooker", "runtime", "tests", "samples",
                              "benchmarks"], cwd=REPO, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]
