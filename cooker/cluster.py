@@ -50,15 +50,16 @@ class ClusterError(Exception):
     error (exit 2): nothing was cooked."""
 
 
-def connect(address: str, timeout: float = CONNECT_TIMEOUT_S) -> Any:
-    """A `distributed.Client` of the scheduler at `address` (tcp://HOST:PORT)."""
+def connect(address: str, timeout: float | None = None) -> Any:
+    """A `distributed.Client` of the scheduler at `address` (tcp://HOST:PORT); `timeout`
+    defaults to `CONNECT_TIMEOUT_S`."""
     try:
         from distributed import Client
     except ImportError:
         raise ClusterError(f"--scheduler needs dask.distributed, which is not installed: pip "
                            f"install 'himalaya-cooker[{EXTRA}]'") from None
     try:
-        return Client(address, timeout=timeout, set_as_default=False)
+        return Client(address, timeout=timeout or CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise ClusterError(f"cannot reach a Dask scheduler at {address}: {exc}") from None
 
@@ -95,6 +96,13 @@ class DaskExecutor:
         self.token = uuid.uuid4().hex[:12]
         """Names this build's tasks (`himalaya-cook-TOKEN-I`): two builds never share a key."""
         self.checked = False
+        self.rerun_alone: list[int] = []
+        """The jobs the scheduler gave up on that ran again alone (the indices `results` got)."""
+
+    def key(self, index: int, suffix: str = "") -> str:
+        """The task key of job `index` of this build (what the dashboard and worker logs show);
+        `suffix` "-alone" for its run alone."""
+        return f"himalaya-cook-{self.token}-{index}{suffix}"
 
     def check(self, jobs: Sequence[Job], cache_dir: str | None) -> None:
         """Refuse (ClusterError) a cluster whose workers would fail every asset the same way:
@@ -133,6 +141,7 @@ class DaskExecutor:
         self.check(jobs, cache_dir)
         given_up: list[int] = []
         yield from self._run(range(len(jobs)), jobs, cache_dir, given_up, "")
+        self.rerun_alone = given_up
         for i in given_up:  # alone: a death now is the asset's, not a neighbour's
             lost: list[int] = []
             yield from self._run([i], jobs, cache_dir, lost, "-alone")
@@ -140,9 +149,9 @@ class DaskExecutor:
                 yield i, worker_died_result(jobs[i], self._detail())
 
     def _detail(self) -> str:
-        failures = self.client.run_on_scheduler(_allowed_failures)
-        return (f"it took down the worker running it {int(failures) + 1} times, and again "
-                "when it ran alone")
+        deaths = int(self.client.run_on_scheduler(_allowed_failures)) + 1
+        return (f"{deaths} workers died running it (the scheduler's allowed-failures is "
+                f"{deaths - 1}), and {deaths} more when it ran alone")
 
     def _run(self, indices: Sequence[int], jobs: Sequence[Job], cache_dir: str | None,
              lost: list[int], suffix: str) -> Iterator[tuple[int, JobResult]]:
@@ -150,7 +159,7 @@ class DaskExecutor:
         jobs whose tasks the scheduler gave up on go to `lost`, the others are yielded."""
         from distributed import KilledWorker, as_completed
 
-        keys = [f"himalaya-cook-{self.token}-{i}{suffix}" for i in indices]
+        keys = [self.key(i, suffix) for i in indices]
         futures = self.client.map(run_job, [jobs[i] for i in indices], cache_dir=cache_dir,
                                   key=keys, pure=False)
         where = {f.key: i for f, i in zip(futures, indices, strict=True)}
