@@ -8,6 +8,10 @@ Invariants:
 * `normalized` integers become floats by the glTF rule (signed: max(c / (2^(b-1) - 1), -1),
   unsigned: c / (2^b - 1)), computed in float64 and rounded once to float32.
 * Sparse substitution happens after the base decode, indices range-checked.
+* A meshopt-compressed buffer view (EXT/KHR_meshopt_compression) is decoded once, when an
+  accessor first reads it, into `count x byteStride` bytes that then stand for the view: its
+  size was checked at load (`gltf_io.meshopt_views`) and is charged to the budget before the
+  decode allocates it; a corrupt stream is E_MESHOPT.
 * Each accessor is decoded, converted to float32 and widened to int64 indices at most once
   (cached, read-only): a thousand primitives sharing one accessor hold one copy, and the bytes
   decoded over the document are charged to a `MemoryBudget` of `Limits.max_memory` first.
@@ -49,6 +53,7 @@ class AccessorReader:
         self._raw: dict[int, np.ndarray] = {}
         self._floats: dict[int, np.ndarray] = {}
         self._indices: dict[int, np.ndarray] = {}
+        self._decoded_views: dict[int, memoryview] = {}
         # Its own budget: validate decodes every accessor, referenced or not, besides the cook.
         self.decoded = MemoryBudget(doc.limits.max_memory, str(doc.path))
 
@@ -160,6 +165,8 @@ class AccessorReader:
             raise doc.error(Code.REFERENCE, ptr, f"bufferView {view_index!r} does not exist")
         view = views[view_index]
         vptr = f"/bufferViews/{view_index}"
+        if view_index in doc.meshopt:
+            return self._meshopt_view(view_index, vptr)
         buffer_index = view.buffer
         if type(buffer_index) is not int or not 0 <= buffer_index < len(doc.buffers):
             raise doc.error(Code.REFERENCE, f"{vptr}/buffer", f"buffer {buffer_index!r} does not "
@@ -174,6 +181,39 @@ class AccessorReader:
         if stride is not None:
             stride = _int_field(doc, stride, f"{vptr}/byteStride", minimum=1)
         return buf[offset:offset + length], stride
+
+    def _meshopt_view(self, view_index: int, vptr: str) -> tuple[memoryview, int | None]:
+        """A compressed view's decoded bytes (decoded on first use) and its byteStride."""
+        doc = self.doc
+        view = doc.gltf.bufferViews[view_index]
+        stride = view.byteStride
+        if stride is not None:
+            stride = _int_field(doc, stride, f"{vptr}/byteStride", minimum=1)
+        if view_index in self._decoded_views:
+            return self._decoded_views[view_index], stride
+        mv = doc.meshopt[view_index]
+        eptr = f"{vptr}/extensions/{mv.extension}"
+        source = doc.buffers[mv.buffer]
+        if mv.byte_offset + mv.byte_length > len(source):
+            raise doc.error(Code.BUFFER_BOUNDS, eptr, f"compressed bytes {mv.byte_offset}.."
+                            f"{mv.byte_offset + mv.byte_length} exceed buffer {mv.buffer} "
+                            f"({len(source)} bytes)")
+        self.decoded.charge(mv.count * mv.stride, f"{eptr}/count",
+                            f"decoding {mv.count} x {mv.stride} meshopt bytes")
+        from . import meshopt_decode  # numba loads with the first compressed view only
+
+        data = source[mv.byte_offset:mv.byte_offset + mv.byte_length]
+        decode = {"ATTRIBUTES": meshopt_decode.decode_attributes,
+                  "TRIANGLES": meshopt_decode.decode_triangles,
+                  "INDICES": meshopt_decode.decode_indices}[mv.mode]
+        try:
+            out = decode(data, mv.count, mv.stride)
+            meshopt_decode.unfilter(out, mv.filter, mv.count, mv.stride)
+        except meshopt_decode.MeshoptError as exc:
+            raise doc.error(Code.MESHOPT, eptr, str(exc)) from None
+        out.flags.writeable = False
+        self._decoded_views[view_index] = memoryview(out)
+        return self._decoded_views[view_index], stride
 
     def _view_elements(self, acc, ptr: str, dtype: np.dtype, ncomp: int,  # noqa: ANN001
                        count: int) -> np.ndarray:

@@ -31,6 +31,8 @@ class Code(str, enum.Enum):
     NODE_GRAPH = "E_NODE_GRAPH"  # node cycle, or a node with several parents
     UNSUPPORTED_EXTENSION = "E_UNSUPPORTED_EXTENSION"  # extensionsRequired names one we lack
     LIMIT = "E_LIMIT"  # a declared size exceeds the configured limit
+    MESHOPT = "E_MESHOPT"  # a meshopt-compressed buffer view: bad layout, or a corrupt stream
+    DRACO = "E_DRACO"  # a Draco-compressed primitive: corrupt, or not what its accessors declare
     OUTPUT_IS_INPUT = "E_OUTPUT_IS_INPUT"  # the output names a file the run reads
     LEVEL_SYNTAX = "E_LEVEL_SYNTAX"  # a level file is not valid TOML (or JSON for .json)
     LEVEL_SCHEMA = "E_LEVEL_SCHEMA"  # a level entry has the wrong type, or a missing/unknown key

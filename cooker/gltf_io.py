@@ -40,6 +40,11 @@ GLB_CHUNK_BIN = 0x004E4942
 SUPPORTED_EXTENSIONS = frozenset({
     "KHR_mesh_quantization",
     "EXT_mesh_gpu_instancing",
+    # Compressed geometry: meshopt buffer views are decoded as accessors read them
+    # (cooker/accessors.py), Draco primitives by the ingest stage (cooker/draco_decode.py).
+    "EXT_meshopt_compression",
+    "KHR_meshopt_compression",
+    "KHR_draco_mesh_compression",
     # Extensions that change nothing the cooker stores (shading-only): safe to accept if required.
     "KHR_materials_unlit",
     "KHR_materials_emissive_strength",
@@ -134,6 +139,10 @@ class Document:
     not be one of them (the cook refuses `-o` onto its own source or buffer)."""
     budget: MemoryBudget | None = None
     """What the load and the cook's stages have committed of `limits.max_memory`."""
+    meshopt: dict[int, MeshoptView] = field(default_factory=dict)
+    """The meshopt-compressed buffer views by index, their extension objects checked."""
+    fallback_buffers: frozenset[int] = frozenset()
+    """Buffers that only meshopt-compressed views fill: never read, they may hold nothing."""
 
     def __post_init__(self) -> None:
         if self.budget is None:
@@ -173,6 +182,7 @@ def load(path: str | os.PathLike[str], limits: Limits | None = None) -> Document
     doc = Document(path=path, gltf=gltf, buffers=[], source_bytes=raw, raw_json=obj,
                    limits=limits, inputs=inputs, budget=budget)
     _check_asset(doc)
+    doc.meshopt, doc.fallback_buffers = meshopt_views(doc)
     _charge_buffers(doc)
     doc.buffers = _load_buffers(doc, bin_chunk)
     return doc
@@ -475,7 +485,7 @@ def _charge_buffers(doc: Document) -> None:
     assert doc.budget is not None
     for i, b in enumerate(doc.gltf.buffers or []):
         # what is not a valid length, or over the buffer limit, _load_buffers refuses itself
-        if b.uri is not None and type(b.byteLength) is int and (
+        if b.uri is not None and not is_fallback(doc, i) and type(b.byteLength) is int and (
                 0 < b.byteLength <= doc.limits.max_buffer_bytes):
             doc.budget.charge(b.byteLength, f"/buffers/{i}/byteLength", f"buffer {i}")
 
@@ -491,6 +501,127 @@ def _check_asset(doc: Document) -> None:
                             f"required extension {ext} is not supported by this cooker")
 
 
+MESHOPT_EXTENSIONS = ("EXT_meshopt_compression", "KHR_meshopt_compression")
+
+
+@dataclass(frozen=True)
+class MeshoptView:
+    """A buffer view's meshopt extension object, every field type-checked and the layout
+    rules of the extension (stride per mode and filter, count x stride = the view's length,
+    the limit on a buffer's size) proven, so a decoder may trust `count` and `stride`."""
+
+    extension: str
+    buffer: int
+    byte_offset: int
+    byte_length: int
+    stride: int
+    count: int
+    mode: str
+    filter: str
+
+
+def _mo_int(doc: Document, ext: dict[str, Any], key: str, ptr: str, minimum: int,
+            default: int | None = None) -> int:
+    v = ext.get(key, default)
+    if type(v) is not int or v < minimum:
+        raise doc.error(Code.SCHEMA, f"{ptr}/{key}", f"must be an integer >= {minimum}, got "
+                        f"{_json_type(v)}")
+    return v
+
+
+def _meshopt_view(doc: Document, index: int, name: str, ext: Any, view: Any) -> MeshoptView:
+    """One view's extension object, checked (E_SCHEMA for types, E_MESHOPT for layout)."""
+    ptr = f"/bufferViews/{index}/extensions/{name}"
+    if not isinstance(ext, dict):
+        raise doc.error(Code.SCHEMA, ptr, f"must be a JSON object, got {_json_type(ext)}")
+    from .meshopt_decode import FILTERS, MODES
+
+    mode, filt = ext.get("mode"), ext.get("filter", "NONE")
+    filters = FILTERS if name == "KHR_meshopt_compression" else FILTERS[:4]  # COLOR is KHR's
+    for key, value, allowed in (("mode", mode, MODES), ("filter", filt, filters)):
+        if not isinstance(value, str):
+            raise doc.error(Code.SCHEMA, f"{ptr}/{key}", f"must be a string, got "
+                            f"{_json_type(value)}")
+        if value not in allowed:
+            raise doc.error(Code.MESHOPT, f"{ptr}/{key}", f"unknown {key} {value[:40]!r} "
+                            f"({name} defines {', '.join(allowed)})")
+    mv = MeshoptView(name, _mo_int(doc, ext, "buffer", ptr, 0),
+                     _mo_int(doc, ext, "byteOffset", ptr, 0, default=0),
+                     _mo_int(doc, ext, "byteLength", ptr, 1),
+                     _mo_int(doc, ext, "byteStride", ptr, 1), _mo_int(doc, ext, "count", ptr, 1),
+                     mode, filt)
+    problem = _meshopt_layout_problem(mv)
+    if problem:
+        raise doc.error(Code.MESHOPT, ptr, problem)
+    decoded = mv.count * mv.stride
+    if decoded > doc.limits.max_buffer_bytes:
+        raise doc.error(Code.LIMIT, f"{ptr}/count", f"{mv.count} x {mv.stride} bytes decode to "
+                        f"{decoded} bytes, limit {doc.limits.max_buffer_bytes}")
+    if type(view.byteLength) is int and view.byteLength != decoded:
+        raise doc.error(Code.MESHOPT, ptr, f"count {mv.count} x byteStride {mv.stride} = "
+                        f"{decoded} bytes, the buffer view's byteLength is {view.byteLength}")
+    return mv
+
+
+def _meshopt_layout_problem(mv: MeshoptView) -> str | None:
+    """The extension's rule that `mv` breaks, if any."""
+    s = mv.stride
+    if mv.mode == "ATTRIBUTES":
+        if s % 4 or s > 256:
+            return f"ATTRIBUTES needs a byteStride divisible by 4 in [4, 256], got {s}"
+        need = {"OCTAHEDRAL": (4, 8), "QUATERNION": (8,), "COLOR": (4, 8)}.get(mv.filter)
+        if need and s not in need:
+            return f"filter {mv.filter} needs byteStride {' or '.join(map(str, need))}, got {s}"
+        return None
+    if s not in (2, 4):
+        return f"{mv.mode} needs byteStride 2 or 4, got {s}"
+    if mv.filter != "NONE":
+        return f"{mv.mode} takes no filter, got {mv.filter}"
+    if mv.mode == "TRIANGLES" and mv.count % 3:
+        return f"TRIANGLES needs a count divisible by 3, got {mv.count}"
+    return None
+
+
+def meshopt_views(doc: Document) -> tuple[dict[int, MeshoptView], frozenset[int]]:
+    """The compressed buffer views, checked, and the fallback buffers.
+
+    A fallback buffer is one that the extension marks `fallback`, or one without a uri that
+    only compressed views reference; no extension object may name it as its source."""
+    views: dict[int, MeshoptView] = {}
+    plain_refs: set[object] = set()
+    for i, view in enumerate(doc.gltf.bufferViews or []):
+        exts = view.extensions or {}
+        names = [n for n in MESHOPT_EXTENSIONS if n in exts]
+        if len(names) == 2:
+            raise doc.error(Code.MESHOPT, f"/bufferViews/{i}/extensions", "a buffer view uses "
+                            "EXT_meshopt_compression or KHR_meshopt_compression, not both")
+        if names:
+            views[i] = _meshopt_view(doc, i, names[0], exts[names[0]], view)
+        else:
+            plain_refs.add(view.buffer)
+    buffers = doc.gltf.buffers or []
+    parents = {view.buffer for i, view in enumerate(doc.gltf.bufferViews or []) if i in views}
+    fallback = set()
+    for b, buf in enumerate(buffers):
+        flags = [(buf.extensions or {}).get(n) for n in MESHOPT_EXTENSIONS]
+        marked = any(isinstance(f, dict) and f.get("fallback") is True for f in flags)
+        if marked or (buf.uri is None and b in parents and b not in plain_refs):
+            fallback.add(b)
+    for i, mv in views.items():
+        ptr = f"/bufferViews/{i}/extensions/{mv.extension}/buffer"
+        if not mv.buffer < len(buffers):
+            raise doc.error(Code.REFERENCE, ptr, f"buffer {mv.buffer} does not exist")
+        if mv.buffer in fallback:
+            raise doc.error(Code.MESHOPT, ptr, f"buffer {mv.buffer} is a fallback buffer (no "
+                            "data of its own); compressed data cannot come from it")
+    return views, frozenset(fallback)
+
+
+def is_fallback(doc: Document, index: int) -> bool:
+    """Whether buffer `index` is a meshopt fallback buffer (never read)."""
+    return index in doc.fallback_buffers
+
+
 def _load_buffers(doc: Document, bin_chunk: memoryview | None) -> list[memoryview]:
     out: list[memoryview] = []
     folder = doc.path.parent.resolve()
@@ -503,6 +634,10 @@ def _load_buffers(doc: Document, bin_chunk: memoryview | None) -> list[memoryvie
         if length > doc.limits.max_buffer_bytes:
             raise doc.error(Code.LIMIT, f"{ptr}/byteLength", f"{length} bytes, limit "
                             f"{doc.limits.max_buffer_bytes}")
+        if is_fallback(doc, i):
+            data = memoryview(b"")  # filled by the compressed views only: never read
+            out.append(data)
+            continue
         if buf.uri is None:
             if i != 0 or bin_chunk is None:
                 raise doc.error(Code.REFERENCE, ptr, "buffer without uri needs a GLB BIN chunk "
