@@ -5,7 +5,12 @@ included): a cold `build` with `--jobs 1` and with every `--jobs` up to the core
 chart), a warm `build` where every asset is a cache hit, ninja over `build --ninja` (cold, and
 the no-op run), a loop of one `himalaya-cook cook` process per file, and per-file loops of
 `gltfpack -noq -gt` and `gltf-transform tangents` (npm packages installed into
-build/npm when absent; their columns are left out when npm cannot install them). The workload
+build/npm when absent; their columns are left out when npm cannot install them), and the cold
+build on a Dask `LocalCluster` of 2 worker processes (`build --scheduler`) against the local
+`--jobs 2` (wall times; Dask's first build also pays the workers' first import of the cooker,
+its second does not), with each executor's overhead per task: in process, on small synthetic
+assets, the slope of (wall - cook time / 2 workers) over two build sizes, and the fixed cost
+of a build (the pool's or the cluster check's start). The workload
 is the cookable corpus (every positive, uncompressed main file), or synthetic assets without it.
 Targets (issue 13): cold `--jobs 1` <= 0.5x the gltfpack loop, warm <= 1 s, ninja no-op <= 0.2 s.
 """
@@ -97,6 +102,69 @@ def _ninja(files: list[Path], work: Path) -> dict[str, Any]:
     return {"cold_seconds": round(cold, 3), "noop_seconds": round(noop, 4)}
 
 
+def _overhead(seconds: float, report: Path, workers: int) -> dict[str, Any]:
+    """Wall seconds of a CLI build, and the cook time its workers spent (from its report)."""
+    assets = json.loads(report.read_text(encoding="utf-8"))["assets"]
+    return {"seconds": round(seconds, 3),
+            "cook_seconds_per_worker": round(sum(a["seconds"] for a in assets) / workers, 3)}
+
+
+def _per_task(executor: Any, root: Path, sizes: tuple[int, int]) -> dict[str, float]:
+    """The executor's cost per task and fixed cost per build, in process (no CLI start-up):
+    the slope and intercept of (wall - cook time / 2 workers) over two build sizes."""
+    from cooker.build import discover, run_jobs
+
+    spent = []
+    for n in sizes:
+        best = float("inf")
+        for rep in range(2):
+            jobs = discover([root / f"n{n}"], root / f"out{n}-{rep}")
+            t0 = time.perf_counter()
+            results = run_jobs(jobs, executor, None)
+            wall = time.perf_counter() - t0
+            best = min(best, wall - sum(r.seconds for r in results) / 2)
+        spent.append(best)
+    slope = (spent[1] - spent[0]) / (sizes[1] - sizes[0])
+    return {"overhead_ms_per_task": round(1e3 * slope, 3),
+            "fixed_ms_per_build": round(1e3 * (spent[0] - slope * sizes[0]), 1)}
+
+
+def _dask(files: list[Path], work: Path, quick: bool) -> dict[str, Any]:
+    """A cold build on a LocalCluster (2 processes, 1 thread each) beside a local --jobs 2,
+    and each executor's overhead per task on small synthetic assets."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        return {"error": "dask.distributed not installed (the 'cluster' extra)"}
+    from cooker.build import LocalExecutor
+    from cooker.cluster import DaskExecutor
+
+    sizes = (10, 30) if quick else (20, 80)
+    for n in sizes:
+        asset_tree(work / "tiny" / f"n{n}", n)
+    out: dict[str, Any] = {"workers": 2, "per_task_sizes": list(sizes)}
+    seconds, _ = _build(files, work / "local-j2", work / "local-j2-cache", 2)
+    out["local_jobs2"] = _overhead(seconds, work / "local-j2.json", 2)
+    out["local_jobs2"] |= _per_task(LocalExecutor(2), work / "tiny", sizes)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=40) as cluster:
+        for run_name in ("dask_cold_workers", "dask_warm_workers"):
+            report = work / f"{run_name}.json"
+            seconds, proc = _timed([*COOK, "build", *map(str, files), "--out-dir",
+                                    str(work / run_name), "--cache-dir",
+                                    str(work / f"{run_name}-cache"), "-q", "--report",
+                                    str(report), "--scheduler", cluster.scheduler_address])
+            if proc.returncode not in (0, 1):
+                return {**out, "error": proc.stderr[-1000:]}
+            out[run_name] = _overhead(seconds, report, 2)
+        with Client(cluster, set_as_default=False) as client:
+            out["dask_warm_workers"] |= _per_task(DaskExecutor(client), work / "tiny", sizes)
+    out["dask_over_local_ms_per_task"] = round(
+        out["dask_warm_workers"]["overhead_ms_per_task"]
+        - out["local_jobs2"]["overhead_ms_per_task"], 3)
+    return out
+
+
 def run(out_dir: Path, quick: bool) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bench-build-") as tmp:
         work = Path(tmp)
@@ -114,6 +182,7 @@ def run(out_dir: Path, quick: bool) -> dict[str, Any]:
         result["warm_build_seconds"] = round(min(s for s, _ in warm), 3)
         result["warm_cache_hits"] = warm[0][1]["cache_hits"]
         result["ninja"] = _ninja(files, work)
+        result["dask"] = _dask(files, work, quick)
         result["cook_loop"] = _loop(lambda f, o: [*COOK, "cook", str(f), "-o",
                                                   str(o.with_suffix(".hscene")), "-q",
                                                   "--no-cache"], files, work / "cook-loop")
@@ -163,6 +232,14 @@ def _chart(r: dict[str, Any], path: Path) -> None:
     if "noop_seconds" in r["ninja"]:
         rows += [("ninja cold", r["ninja"]["cold_seconds"]),
                  ("ninja no-op", r["ninja"]["noop_seconds"])]
+    dask = r.get("dask", {})
+    for key, label in (("local_jobs2", "-j2 (again)"), ("dask_cold_workers", "Dask, 2 workers"),
+                       ("dask_warm_workers", "Dask, 2 warm workers")):
+        if key in dask:
+            per_task = dask[key].get("overhead_ms_per_task")
+            rows.append((f"build cold {label}" + (f" ({per_task:.1f} ms/task)"
+                                                   if per_task is not None else ""),
+                         dask[key]["seconds"]))
     for key, label in (("cook_loop", "cook per file"), ("gltfpack_loop", "gltfpack per file"),
                        ("gltf_transform_tangents_loop", "gltf-transform per file")):
         if key in r:
