@@ -13,8 +13,10 @@ Conventions and invariants (everything below relies on them):
   whose normal is (near) zero, as the far plane of an infinite projection is, never divides.
 * Touching counts as intersecting (closed sets), so a flat box lying on a plane is visible.
 * Every test is conservative: `cull` and `cull_spheres` keep at least every box that
-  `cull_exact` (the separating-axis reference, in float64) keeps. The float32 fast paths add a
-  rigorous rounding slack per plane, derived in `_rounding_slack`, instead of trusting luck.
+  `cull_exact` (the separating-axis reference, in float64) keeps. The fast paths (compiled,
+  `runtime.cull_kernels`) add a rigorous rounding slack per box and plane, derived in
+  `_rounding_slack` from that box's own coordinates, instead of trusting luck: whether a box
+  is kept never depends on the other boxes of the call.
 * NaN in a box keeps it (a comparison with NaN never rejects); NaN or Inf in a matrix raises.
 * Results are ascending ``uint32`` instance indices.
 """
@@ -38,12 +40,6 @@ DEGENERATE_RTOL = 1e-6
 """A plane whose normal is shorter than this times the longest one is treated as absent: it is at
 least ~1e6 frustum sizes away (an infinite or nearly infinite far plane). Dropping a plane only
 keeps more boxes, so this is always safe."""
-
-DEFAULT_CHUNK = 8192
-"""Instances per block: 8192 x 96-byte records (768 KiB) plus the (8192, 8) float32 plane
-distances stay in a 2 MiB L2 while BLAS, the compare and the compaction pass over them."""
-
-_ALL_PASS_BYTES = np.uint64(0)
 
 
 # --------------------------------------------------------------------------- planes
@@ -95,179 +91,125 @@ def _active(planes: np.ndarray) -> np.ndarray:
     return planes[np.any(planes[:, :3] != 0.0, axis=1)]
 
 
-def _kappa(normals: np.ndarray) -> float:
-    """Smallest ||N^-1||_inf over triples of plane normals: turns plane distances into a bound
-    on coordinates (|q|_inf <= kappa * max_p |n_p . q|). Infinite when the normals span < 3D."""
-    return _kappa_cached(np.ascontiguousarray(normals, dtype=np.float64).tobytes())
-
-
-@functools.lru_cache(maxsize=256)
-def _kappa_cached(key: bytes) -> float:
-    normals = np.frombuffer(key, dtype=np.float64).reshape(-1, 3)
-    best = np.inf
-    for tri in itertools.combinations(range(len(normals)), 3):
-        n3 = normals[list(tri)]
-        if abs(np.linalg.det(n3)) < 1e-9:
-            continue
-        best = min(best, float(np.abs(np.linalg.inv(n3)).sum(axis=1).max()))
-    return best
-
-
 # --------------------------------------------------------------------------- fast tests
 
+_UNIT_ROUNDOFF = 2.0 ** -53
+SLACK_UNITS = 32.0
+"""The slack is this many float64 unit roundoffs of each term's magnitude. Four would bound the
+kernel's own rounding (a sum of 4 products, `_rounding_slack`); the rest covers the float64
+rounding of `exact_mask` (6 products) and of the slack's own arithmetic, with room to spare."""
 
-def _rounding_slack(planes: np.ndarray, kappa: float, magnitude: float, eps: float) -> np.ndarray:
-    """Per-plane bound on |computed - exact| for the p-vertex (or sphere-centre) distance.
+COORDINATE_LIMIT = 1e300
+"""Boxes with a coordinate beyond this are kept untested: float64 sums of such terms could
+overflow, and no float32 box (|x| < 3.5e38) comes near it."""
 
-    Float error analysis: the computed ``D_p = fl(sum_j w_pj x_j)`` over <= 6 terms, with the
-    weights rounded to the working precision, is off by at most ``7 eps sum_j |n_pj x_pj|``, and
-    the threshold ``-d`` by ``eps |d|``. To bound the coordinates without reading them again we
-    use what the matrix product already gives: ``magnitude`` >= max |D_p| and >= the box's L1
-    size E over a block. Three independent unit normals give the box's min corner
-    ``|q|_inf <= kappa (M + E)``, and every corner is within E of it, so every coordinate is at
-    most ``(2 kappa + 1) M``. The factor 2 below covers the rounding of M and E themselves.
+
+def _rounding_slack(planes: np.ndarray, extra_terms: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-plane ``(a, b)``: a box whose largest absolute coordinate is m is rejected by plane p
+    only when its computed distance is below ``-(a_p m + b_p)``.
+
+    Float error analysis, per box and per plane (nothing is shared with another box, so the
+    test of a box never depends on its neighbours): the kernel computes
+    ``D = fl(n_x x + n_y y + n_z z + d)`` in float64 from exact float64 coordinates (a float32
+    is exact in float64), a dot product of 4 terms, so ``|D - exact| <= g_4 T`` with
+    ``g_4 = 4u / (1 - 4u)`` and ``T = sum_j |n_j x_j| + |d| <= |n|_1 m + |d|``. `extra_terms` is
+    the number of further terms of magnitude <= m (a sphere's radius: 1). The threshold
+    ``SLACK_UNITS u (( |n|_1 + extra) m + |d|)``, itself computed with two roundings, exceeds
+    that bound plus the error of `exact_mask`'s own float64 arithmetic, so every box the
+    reference keeps is kept; `tiny` covers underflow (each of the few operations can lose at
+    most 2^-1075 absolutely).
     """
-    coord = 2.0 * (2.0 * kappa + 1.0) * magnitude
-    return 8.0 * eps * (np.abs(planes[:, :3]).sum(axis=1) * coord + np.abs(planes[:, 3]))
+    units = SLACK_UNITS * _UNIT_ROUNDOFF
+    a = units * (np.abs(planes[:, :3]).sum(axis=1) + extra_terms)
+    b = units * np.abs(planes[:, 3]) + float(np.finfo(np.float64).tiny)
+    return np.ascontiguousarray(a), np.ascontiguousarray(b)
 
 
-def _pow2_ceil(x: float) -> float:
-    """Round a block magnitude up to a power of two so thresholds are rebuilt only rarely."""
-    if not np.isfinite(x):
-        return np.inf
-    if x <= 0.0:
-        return 0.0
-    return float(2.0 ** np.ceil(np.log2(x)))
+@functools.cache
+def _kernels() -> Any:
+    """The compiled loops, imported on the first cull: numba loads only when culling runs."""
+    from . import cull_kernels
+
+    return cull_kernels
 
 
-def _paired_view(aabb_min: np.ndarray, aabb_max: np.ndarray) -> np.ndarray | None:
-    """A zero-copy (N, 6) view [min | max] when max follows min in memory with equal strides,
-    as in an INSTANCE_DTYPE record; None otherwise. BLAS reads it with a leading dimension of
-    24 floats, so the 96-byte records are never repacked by numpy."""
-    if (aabb_min.dtype != aabb_max.dtype or aabb_min.shape != aabb_max.shape
-            or aabb_min.strides != aabb_max.strides or aabb_min.ndim != 2):
-        return None
-    size = aabb_min.dtype.itemsize
-    lo = aabb_min.__array_interface__["data"][0]
-    hi = aabb_max.__array_interface__["data"][0]
-    if hi - lo != 3 * size or aabb_min.strides[1] != size or aabb_min.strides[0] % size:
-        return None
-    base = aabb_min
-    return np.lib.stride_tricks.as_strided(base, shape=(aabb_min.shape[0], 6),
-                                           strides=(aabb_min.strides[0], size), writeable=False)
+def _float_array(a: Any) -> np.ndarray:
+    """`a` as it lies when float32 or float64 (the kernel takes any strides), else float64."""
+    arr = np.asarray(a)
+    if arr.dtype not in (np.float32, np.float64) or arr.dtype.byteorder not in "=|":
+        arr = arr.astype(np.float64)
+    return arr
 
 
-def _prepare_boxes(aabb_min: Any, aabb_max: Any) -> tuple[np.ndarray, np.ndarray, np.dtype]:
-    mn, mx = np.asarray(aabb_min), np.asarray(aabb_max)
+def _prepare_boxes(aabb_min: Any, aabb_max: Any) -> tuple[np.ndarray, np.ndarray]:
+    mn, mx = _float_array(aabb_min), _float_array(aabb_max)
     if mn.shape != mx.shape or mn.ndim != 2 or mn.shape[1] != 3:
         raise ValueError(f"aabb_min/aabb_max must both be (N, 3), got {mn.shape} and {mx.shape}")
-    work = np.dtype(np.float32) if (mn.dtype == np.float32 and mx.dtype == np.float32) \
-        else np.dtype(np.float64)
-    return mn.astype(work, copy=False), mx.astype(work, copy=False), work
+    return mn, mx
 
 
-class _BlockTester:
-    """Runs ``fail_p = D_p < thr_p`` on blocks of D (chunk, 8) with a contiguous compare.
-
-    Columns 0..k-1 of D are plane distances; the others carry values that only feed the
-    rounding bound (threshold -inf, they never reject). A (chunk, 8) vs (8,) broadcast compare
-    runs numpy's inner loop 8 elements at a time (~5x slower than the flat loop), so the
-    thresholds are tiled once to chunk*8 and rebuilt only when a block's power-of-two magnitude
-    changes. The 8 bool lanes of a row are read as one uint64: zero means no plane rejected.
-    """
-
-    def __init__(self, planes: np.ndarray, chunk: int, work: np.dtype) -> None:
-        self.planes = planes
-        self.kappa = _kappa(planes[:, :3])
-        self.eps = float(np.finfo(work).eps) / 2.0  # unit roundoff
-        self.work = work
-        self.d = np.empty((chunk, 8), work)
-        self.fail = np.empty((chunk, 8), np.bool_)
-        self.keep = np.empty(chunk, np.bool_)
-        self.tile = np.empty(chunk * 8, work)
-        self.magnitude = -1.0
-
-    def _thresholds(self, magnitude: float) -> None:
-        slack = _rounding_slack(self.planes, self.kappa, magnitude, self.eps)
-        thr64 = np.full(8, -np.inf)
-        thr64[:len(self.planes)] = -self.planes[:, 3] - slack
-        if np.any(np.isnan(thr64)):
-            thr64[:] = -np.inf  # no finite error bound (overflow, NaN): reject nothing
-        thr = thr64.astype(self.work)
-        # Round toward -inf so the cast never moves a threshold inward.
-        thr = np.where(thr.astype(np.float64) > thr64,
-                       np.nextafter(thr, self.work.type(-np.inf)), thr)
-        self.tile.reshape(-1, 8)[:] = thr
-        self.magnitude = magnitude
-
-    def keep_rows(self, d: np.ndarray) -> np.ndarray:
-        n = d.shape[0]
-        flat = d.reshape(-1)
-        # fmax/fmin skip NaN (those rows are kept anyway); an Inf makes the bound infinite.
-        mag = _pow2_ceil(max(float(np.fmax.reduce(flat)), -float(np.fmin.reduce(flat))))
-        if mag != self.magnitude:
-            self._thresholds(mag)
-        fail = self.fail[:n]
-        np.less(flat, self.tile[:8 * n], out=fail.reshape(-1))
-        keep = self.keep[:n]
-        np.equal(fail.view(np.uint64).reshape(-1), _ALL_PASS_BYTES, out=keep)
-        return keep
-
-
-def _weights(planes: np.ndarray, work: np.dtype) -> np.ndarray:
-    """(6, 8) weights over [min xyz | max xyz]: column p holds plane p's normal in the min slot
-    (n_j <= 0) or the max slot (n_j > 0), which selects the p-vertex with no per-instance
-    branch; column 7 sums the extents (x1 - x0 + y1 - y0 + z1 - z0) for the rounding bound."""
-    w = np.zeros((6, 8))
-    for p, n in enumerate(planes[:, :3]):
-        for j in range(3):
-            w[j + 3 * int(n[j] > 0), p] = n[j]
-    w[:3, 7] = -1.0
-    w[3:, 7] = 1.0
-    return w.astype(work)
-
-
-def visible_mask(planes: Any, aabb_min: Any, aabb_max: Any, *,
-                 chunk: int = DEFAULT_CHUNK) -> np.ndarray:
-    """Boolean mask of boxes the p-vertex test keeps (see `cull`)."""
+def _plane_groups(planes: Any, extra_terms: float) -> list[tuple[np.ndarray, ...]]:
+    """The active planes in groups of 6 (the kernels' fixed count), each as ``(normals, d, a,
+    b)`` with (6, 3) normals; a short group is padded with always-pass rows (normal 0, d 1)."""
     p = _active(_check_planes(planes))
-    if len(p) > 7:
-        raise ValueError("at most 7 planes that can reject (one uint64 of lanes per box)")
-    mn, mx, work = _prepare_boxes(aabb_min, aabb_max)
-    n = mn.shape[0]
-    out = np.ones(n, np.bool_)
-    if n == 0 or len(p) == 0:
-        return out
-    w = _weights(p, work)
-    chunk = max(1, min(chunk, n))
-    tester = _BlockTester(p, chunk, work)
-    paired = _paired_view(mn, mx)
-    w_min, w_max = w[:3], w[3:]
-    tmp = None if paired is not None else np.empty((chunk, 8), work)
-    for s in range(0, n, chunk):
-        e = min(n, s + chunk)
-        d = tester.d[:e - s]
-        if paired is not None:
-            np.matmul(paired[s:e], w, out=d)
-        else:  # two (C, 3) x (3, 8) products; BLAS takes any row stride
-            np.matmul(mn[s:e], w_min, out=d)
-            t = tmp[:e - s]
-            np.matmul(mx[s:e], w_max, out=t)
-            d += t
-        out[s:e] = tester.keep_rows(d)
-    return out
+    groups = []
+    for s in range(0, max(len(p), 1), 6):
+        g = np.tile(ALWAYS_PASS, (6, 1))
+        g[:len(p[s:s + 6])] = p[s:s + 6]
+        a, b = _rounding_slack(g, extra_terms)
+        groups.append((np.ascontiguousarray(g[:, :3]), np.ascontiguousarray(g[:, 3]), a, b))
+    return groups
 
 
-def cull(planes: Any, aabb_min: Any, aabb_max: Any, *, chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+def _pvertex_weights(normals: np.ndarray) -> np.ndarray:
+    """(6, 6) weights over [min xyz | max xyz]: plane p's normal component j sits in the max
+    slot where positive, else in the min slot, which selects the p-vertex with no per-box
+    branch; the other slot is 0 (an exact 0 in the sum for finite coordinates)."""
+    w = np.zeros((6, 6))
+    for p, n in enumerate(normals):
+        for j in range(3):
+            w[p, j + 3 * int(n[j] > 0)] = n[j]
+    return w
+
+
+def _run_groups(kernel: Any, arrays: tuple[np.ndarray, ...], groups: list[tuple[np.ndarray, ...]],
+                weights: Any) -> np.ndarray:
+    """Indices kept by every plane group: the first group reads all boxes, a later one (more
+    than 6 planes, not a frustum) only the survivors of the ones before."""
+    n = arrays[0].shape[0]
+    if n > 1 << 32:
+        raise ValueError("at most 2^32 boxes (uint32 indices)")
+    kept: np.ndarray | None = None
+    for normals, d, a, b in groups:
+        part = arrays if kept is None else tuple(x[kept] for x in arrays)
+        out = np.empty(part[0].shape[0], np.uint32)
+        if out.shape[0]:
+            out = out[:kernel(*part, weights(normals), d, a, b, COORDINATE_LIMIT, out)]
+        kept = out if kept is None else kept[out]
+    assert kept is not None
+    return kept
+
+
+def cull(planes: Any, aabb_min: Any, aabb_max: Any) -> np.ndarray:
     """Indices (ascending uint32) of boxes not entirely outside any plane: the p-vertex test.
 
     For each plane the box corner farthest along the normal (the p-vertex) is tested; if even it
-    is outside, the whole box is. The p-vertex choice depends only on the plane's normal signs,
-    so all planes become one (N, 6) x (6, 8) float32 matrix product per block (`_weights`), read
-    straight from strided record views (`_paired_view`). Conservative: a box is rejected only
-    when it is outside by more than the rounding bound of `_rounding_slack`.
+    is outside, the whole box is. One compiled pass (`runtime.cull_kernels`) reads each box
+    where it lies (the file's 96-byte records are read in place), tests every plane in float64
+    and writes the kept indices. Conservative: a box is rejected only when it is outside by
+    more than its own rounding bound (`_rounding_slack`).
     """
-    return np.flatnonzero(visible_mask(planes, aabb_min, aabb_max, chunk=chunk)).astype(np.uint32)
+    mn, mx = _prepare_boxes(aabb_min, aabb_max)
+    return _run_groups(_kernels().pvertex_indices, (mn, mx), _plane_groups(planes, 0.0),
+                       _pvertex_weights)
+
+
+def visible_mask(planes: Any, aabb_min: Any, aabb_max: Any) -> np.ndarray:
+    """Boolean mask of boxes the p-vertex test keeps (see `cull`)."""
+    kept = cull(planes, aabb_min, aabb_max)
+    mask = np.zeros(np.shape(aabb_min)[0], np.bool_)
+    mask[kept] = True
+    return mask
 
 
 def bounding_spheres(aabb_min: Any, aabb_max: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -277,7 +219,7 @@ def bounding_spheres(aabb_min: Any, aabb_max: Any) -> tuple[np.ndarray, np.ndarr
     mx = np.asarray(aabb_max, dtype=np.float64)
     centre = 0.5 * (mn + mx)
     radius = 0.5 * np.linalg.norm(mx - mn, axis=1)
-    packed = np.empty((len(centre), 4), np.float32)  # [cx cy cz r]: one BLAS operand
+    packed = np.empty((len(centre), 4), np.float32)  # [cx cy cz r]: 16 bytes per instance
     c32 = packed[:, :3]
     c32[:] = centre
     # The float32 centre moved by up to |c - c32|: grow the radius by that, then round up.
@@ -288,50 +230,17 @@ def bounding_spheres(aabb_min: Any, aabb_max: Any) -> tuple[np.ndarray, np.ndarr
     return c32, packed[:, 3]
 
 
-def cull_spheres(planes: Any, centres: Any, radii: Any, *, chunk: int = DEFAULT_CHUNK
-                 ) -> np.ndarray:
+def cull_spheres(planes: Any, centres: Any, radii: Any) -> np.ndarray:
     """Indices of spheres not entirely outside any plane: ``n . c + d >= -r`` for all planes.
 
     Cheaper per instance than the box (3 multiply-adds per plane, 16 bytes read) but looser: the
-    sphere around a long thin box sticks far out of it. Same rounding slack as `cull`.
+    sphere around a long thin box sticks far out of it. Same per-sphere rounding slack as `cull`.
     """
-    p = _active(_check_planes(planes))
-    c = np.asarray(centres)
-    r = np.asarray(radii)
-    work = np.dtype(np.float32) if c.dtype == np.float32 and r.dtype == np.float32 \
-        else np.dtype(np.float64)
-    c, r = c.astype(work, copy=False), r.astype(work, copy=False)
-    n = c.shape[0]
-    if n == 0 or len(p) == 0:
-        return np.arange(n, dtype=np.uint32)
-    w = np.zeros((4, 8))
-    w[:3, :len(p)] = p[:, :3].T
-    w[3, :] = 1.0  # + r on every plane; column 7 (no plane) becomes r for the rounding bound
-    w = w.astype(work)
-    packed = None
-    if (c.ndim == 2 and r.ndim == 1 and c.strides[1] == work.itemsize
-            and r.strides[0] == c.strides[0]
-            and r.__array_interface__["data"][0] - c.__array_interface__["data"][0]
-            == 3 * work.itemsize):
-        # radius follows the centre in memory (as `bounding_spheres` lays them out)
-        packed = np.lib.stride_tricks.as_strided(c, shape=(n, 4), strides=(c.strides[0],
-                                                 work.itemsize), writeable=False)
-    if len(p) > 7:
-        raise ValueError("at most 7 planes that can reject")
-    chunk = max(1, min(chunk, n))
-    tester = _BlockTester(p, chunk, work)
-    mask = np.empty(n, np.bool_)
-    for s in range(0, n, chunk):
-        e = min(n, s + chunk)
-        d = tester.d[:e - s]
-        # The sphere's farthest point along every unit normal: n . c + r.
-        if packed is not None:
-            np.matmul(packed[s:e], w, out=d)
-        else:
-            np.matmul(c[s:e], w[:3], out=d)
-            d += r[s:e, None]
-        mask[s:e] = tester.keep_rows(d)
-    return np.flatnonzero(mask).astype(np.uint32)
+    c, r = _float_array(centres), _float_array(radii)
+    if c.ndim != 2 or c.shape[1] != 3 or r.shape != (c.shape[0],):
+        raise ValueError(f"centres must be (N, 3) and radii (N,), got {c.shape} and {r.shape}")
+    return _run_groups(_kernels().sphere_indices, (c, r), _plane_groups(planes, 1.0),
+                       lambda normals: normals)
 
 
 # --------------------------------------------------------------------------- exact reference

@@ -277,14 +277,14 @@ def test_strided_records_and_separate_arrays_give_the_same_indices() -> None:
     rec = np.zeros(50_000, fmt.INSTANCE_DTYPE)
     c = rng.uniform(-60, 60, (50_000, 3))
     rec["aabb_min"], rec["aabb_max"] = c - 1, c + 1
-    assert culling._paired_view(rec["aabb_min"], rec["aabb_max"]) is not None
-    a = culling.cull(CAMERA, rec["aabb_min"], rec["aabb_max"], chunk=1000)
+    a = culling.cull(CAMERA, rec["aabb_min"], rec["aabb_max"])
     b = culling.cull(CAMERA, np.ascontiguousarray(rec["aabb_min"]),
                      np.ascontiguousarray(rec["aabb_max"]))
     d = culling.cull(CAMERA, rec["aabb_min"].astype(np.float64), rec["aabb_max"])
     assert a.dtype == np.uint32 and np.all(np.diff(a.astype(np.int64)) > 0)
     assert np.array_equal(a, b)
-    # float64 boxes take the float64 path: its rounding slack differs, both contain the exact set
+    # float64 boxes are read as they are; float32 ones are exact in float64: the same test
+    assert np.array_equal(a, d)
     assert np.all(np.isin(culling.cull_exact(CAMERA, rec["aabb_min"], rec["aabb_max"]), d))
     assert 0 < len(a) < 50_000
 
@@ -327,9 +327,6 @@ def test_scene_cull_reads_the_mapped_records_and_draw_groups_split_and_sort(tmp_
 
     m = frustum_matrix(-0.1, 0.1, -0.1, 0.1, 0.1, 100, "vk")
     with runtime.open(_tiny_scene(tmp_path)) as scene:
-        mn, mx = scene.instances["aabb_min"], scene.instances["aabb_max"]
-        view = culling._paired_view(mn, mx)
-        assert view is not None and np.shares_memory(view, scene.instances)  # no copy
         visible = scene.cull(m)
         assert visible.tolist() == [0, 1, 2, 3, 4, 5, 6, 8]  # instance 7 is behind the camera
         groups = runtime.draw_groups(scene, visible, camera_position=(0, 0, 0))
@@ -362,3 +359,128 @@ def test_blend_runs_split_when_the_material_changes_between_depths() -> None:
     assert g.blend.draws["material_id"].tolist() == [0, 1, 0]
     assert g.blend.draws["instance_count"].tolist() == [2, 1, 1]
     assert len(g.opaque.draws) == 0
+
+
+# ------------------------------------------------------------------ per-box rounding slack
+
+
+def _textbook_pvertex(planes: np.ndarray, mn: np.ndarray, mx: np.ndarray) -> np.ndarray:
+    """Float64 p-vertex distances (N, P) of the active planes, no slack: numpy's reference."""
+    act = planes[np.any(planes[:, :3] != 0, axis=1)]
+    lo, hi = mn.astype(np.float64), mx.astype(np.float64)
+    return np.stack([np.where(p[:3] > 0, hi, lo) @ p[:3] + p[3] for p in act], axis=1)
+
+
+def test_one_far_box_no_longer_lets_boxes_behind_the_camera_through() -> None:
+    """The old per-block slack grew with a block's largest distance: one box at z = 1e6 made
+    every other box of its 8192 survive, boxes just behind the camera included."""
+    rng = np.random.default_rng(1)
+    c = rng.uniform(-3, 3, (8192, 3))
+    c[:, 2] = rng.uniform(0.001, 0.2, 8192)  # behind the near plane (camera looks down -z)
+    mn, mx = (c - 5e-4).astype(np.float32), (c + 5e-4).astype(np.float32)
+    mn[0], mx[0] = (0, 0, 1e6), (1, 1, 1e6 + 1)
+    assert not culling.exact_mask(CAMERA, mn, mx).any()
+    assert culling.cull(CAMERA, mn, mx).size == 0
+    centres, radii = culling.bounding_spheres(mn, mx)
+    assert culling.cull_spheres(CAMERA, centres, radii).size == 0
+
+
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), kind=KINDS, far=st.floats(1e4, 1e37))
+def test_whether_a_box_is_kept_never_depends_on_its_neighbours(seed: int, kind: str,
+                                                               far: float) -> None:
+    """Far boxes (any magnitude up to float32's range) inserted anywhere and a shuffle of the
+    rest change nothing about which of the other boxes are kept: the false-positive rate is a
+    property of each box alone."""
+    _, planes = random_frustum(seed, kind)
+    rng = np.random.default_rng(seed + 3)
+    mn, mx = boxes_around(planes, rng, 3000)
+    alone = culling.visible_mask(planes, mn, mx)
+    c, r = culling.bounding_spheres(mn, mx)
+    alone_s = np.zeros(len(mn), bool)
+    alone_s[culling.cull_spheres(planes, c, r)] = True
+    k = 40
+    fmn = (rng.uniform(-1, 1, (k, 3)) * far).astype(np.float32)
+    fmx = fmn + np.float32(far * 1e-3)
+    order = rng.permutation(len(mn) + k)  # the far boxes land in every position
+    amn, amx = np.vstack([mn, fmn])[order], np.vstack([mx, fmx])[order]
+    mixed = culling.visible_mask(planes, amn, amx)
+    is_old = order < len(mn)
+    assert np.array_equal(mixed[is_old], alone[order[is_old]])
+    ac, ar = culling.bounding_spheres(amn, amx)
+    mixed_s = np.zeros(len(amn), bool)
+    mixed_s[culling.cull_spheres(planes, ac, ar)] = True
+    assert np.array_equal(mixed_s[is_old], alone_s[order[is_old]])
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), kind=KINDS)
+def test_kernel_agrees_with_the_float64_textbook_test_outside_its_slack(seed: int,
+                                                                       kind: str) -> None:
+    """The compiled test is numpy's float64 p-vertex test but for boxes within the rounding
+    slack (~1e-14 of their own coordinates) of a plane: those, and only those, may differ."""
+    _, planes = random_frustum(seed, kind)
+    mn, mx = boxes_around(planes, np.random.default_rng(seed + 5), 3000)
+    dist = _textbook_pvertex(planes, mn, mx)
+    textbook = (dist >= 0).all(axis=1)
+    kept = culling.visible_mask(planes, mn, mx)
+    m = np.maximum(np.abs(mn), np.abs(mx)).max(axis=1).astype(np.float64)
+    near = (np.abs(dist) <= 1e-12 * (m[:, None] + np.abs(planes[:4, 3]).max())).any(axis=1)
+    assert np.array_equal(kept[~near], textbook[~near])
+    assert np.all(kept | ~textbook)  # never tighter than the textbook test
+
+
+def test_empty_inputs_give_empty_uint32_indices() -> None:
+    e = np.zeros((0, 3), np.float32)
+    for got in (culling.cull(CAMERA, e, e), culling.cull_spheres(CAMERA, e, e[:, 0])):
+        assert got.dtype == np.uint32 and got.shape == (0,)
+    assert culling.visible_mask(CAMERA, e, e).shape == (0,)
+
+
+def test_non_finite_and_beyond_limit_boxes_are_kept_by_both_tests() -> None:
+    """NaN or Inf in any coordinate, or a float64 coordinate past COORDINATE_LIMIT (where the
+    float64 sums could overflow): kept, never silently dropped. The last box is plainly
+    behind the camera and is rejected, so the test has something to reject."""
+    behind = [(-1.0, -1, 5), (1.0, 1, 6)]
+    bad = [np.nan, np.inf, -np.inf, 1e301, -1e308]
+    mn = np.array([[v, 0, 5] for v in bad] + [behind[0]], np.float64)
+    mx = np.array([[1, 1, 6]] * len(bad) + [behind[1]], np.float64)
+    with np.errstate(all="raise"):
+        assert culling.cull(CAMERA, mn, mx).tolist() == list(range(len(bad)))
+        c = np.array([[v, 0, 5.5] for v in bad] + [[0, 0, 5.5]])
+        r = np.ones(len(c))
+        r[0] = np.nan
+        assert culling.cull_spheres(CAMERA, c, r).tolist() == list(range(len(bad)))
+
+
+def test_more_than_six_planes_and_no_planes_that_can_reject() -> None:
+    """The kernels take 6 planes; a seventh (a user clip plane) runs on the survivors."""
+    rng = np.random.default_rng(9)
+    c = rng.uniform(-5, 5, (5000, 3))
+    c[:, 2] -= 5
+    mn, mx = (c - 0.2).astype(np.float32), (c + 0.2).astype(np.float32)
+    clip = np.array([[1.0, 0, 0, 0.5]])  # x >= -0.5
+    planes = np.vstack([CAMERA, clip, -clip + [0, 0, 0, 1.0]])  # and x <= 0.5 + ...
+    planes[-1] = [-1.0, 0, 0, 0.5]
+    textbook = np.flatnonzero((_textbook_pvertex(planes, mn, mx) >= 0).all(axis=1))
+    assert np.array_equal(culling.cull(planes, mn, mx), textbook)
+    assert 0 < len(textbook) < len(culling.cull(CAMERA, mn, mx))
+    assert len(culling.cull(np.tile(culling.ALWAYS_PASS, (6, 1)), mn, mx)) == 5000
+
+
+def test_boxes_of_any_dtype_layout_and_byte_order_give_the_same_indices() -> None:
+    """float32 converts exactly to float64, so every layout of the same values agrees."""
+    rng = np.random.default_rng(4)
+    c = np.round(rng.uniform(-3, 3, (1000, 3)) * 64) / 64
+    c[:, 2] -= 3
+    mn, mx = c - 0.125, c + 0.125
+    want = culling.cull(CAMERA, mn.astype(np.float32), mx.astype(np.float32))
+    assert 0 < len(want) < 1000
+    for dtype in (np.float64, ">f4", "<f8", ">f8"):
+        assert np.array_equal(culling.cull(CAMERA, mn.astype(dtype), mx.astype(dtype)), want)
+    assert np.array_equal(culling.cull(CAMERA, np.asfortranarray(mn), np.asfortranarray(mx)),
+                          want)
+    ints = (np.round(c) - 1).astype(np.int32), (np.round(c) + 1).astype(np.int32)
+    assert np.array_equal(culling.cull(CAMERA, *ints),
+                          culling.cull(CAMERA, *(a.astype(np.float32) for a in ints)))
