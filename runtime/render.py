@@ -461,6 +461,12 @@ def render(scene_path: str | os.PathLike[str], out_png: str | os.PathLike[str],
     aims (None: the default camera), write `out_png`. Returns what was done (device, camera,
     hit fraction, the centre pixel's hit, load stats) for the CLI to print.
 
+    The default camera (`default_camera`) is the three-quarter view fitted to the bounds,
+    unless most of what that view hits is the back of surfaces that surround the rest of the
+    scene along +-X and +-Z (a sky dome, a room): it then looks along -Z from inside them at
+    the centre of the rest, no more than 0.9 of the way out to the enclosure. Why: from
+    outside, such a scene shows nothing but the back of its enclosure.
+
     Rays are made, traced, shaded and compressed `tile_rows` rows at a time while the PNG is
     written (atomically), so memory is bounded by a tile, not by the picture. Depth mode
     traces twice where the picture is more than one tile: once for the range of hit
