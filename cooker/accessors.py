@@ -54,8 +54,29 @@ class AccessorReader:
         self._floats: dict[int, np.ndarray] = {}
         self._indices: dict[int, np.ndarray] = {}
         self._decoded_views: dict[int, memoryview] = {}
+        self._provided: dict[int, object] = {}
         # Its own budget: validate decodes every accessor, referenced or not, besides the cook.
         self.decoded = MemoryBudget(doc.limits.max_memory, str(doc.path))
+
+    def provide(self, index: int, arr: np.ndarray, source: object) -> None:
+        """Make `arr` (count, components), in the accessor's component type, the data of
+        accessor `index`: a Draco primitive's accessors have no storage of their own, their
+        data is what the primitive's blob decodes to (`source` names that blob)."""
+        previous = self._provided.get(index)
+        if previous == source:
+            return
+        if previous is not None:
+            raise self.doc.error(Code.DRACO, f"/accessors/{index}", "the accessor is the "
+                                 "decoded data of two different Draco blobs")
+        arr.flags.writeable = False
+        self._raw[index] = arr
+        self._floats.pop(index, None)
+        self._indices.pop(index, None)
+        self._provided[index] = source
+
+    def view_bytes(self, view_index: object, pointer: str) -> memoryview:
+        """The bytes of a buffer view (decoded, for a meshopt-compressed one), bounds checked."""
+        return self._buffer_view(view_index, pointer)[0]
 
     def count(self, index: int, pointer: str) -> int:
         acc = self._accessor(index, pointer)

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from .accessors import AccessorReader
+from .draco_decode import decode_draco
 from .errors import Code, CookError
 from .gltf_io import Document
 from .triangulate import TRIANGLE_MODES, TRIANGLES, triangle_list
@@ -179,6 +180,7 @@ def read_primitive(doc: Document, reader: AccessorReader, m: int, p: int, prim: 
                                  or not 0 <= material < n_materials):
         raise doc.error(Code.REFERENCE, f"{ptr}/material", f"material {material!r} does not "
                         "exist")
+    decode_draco(doc, reader, ptr, prim)  # a Draco primitive's accessor data is its blob's
     raw_attrs = prim.attributes if isinstance(prim.attributes, dict) else vars(prim.attributes)
     attrs = {k: v for k, v in raw_attrs.items() if v is not None}
     if "POSITION" not in attrs:
