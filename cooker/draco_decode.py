@@ -151,8 +151,11 @@ def _decode_here(blob: bytes) -> tuple[np.ndarray, dict[int, tuple[int, np.ndarr
 def _child(blob: bytes, write_fd: int, cpu_seconds: int, address_bytes: int) -> None:
     """In the forked child: limit ourselves, decode, send the arrays back, exit."""
     try:
-        resource.setrlimit(resource.RLIMIT_CPU, (cpu_seconds, cpu_seconds + 1))
-        resource.setrlimit(resource.RLIMIT_AS, (address_bytes, address_bytes))
+        for kind, soft in ((resource.RLIMIT_CPU, cpu_seconds), (resource.RLIMIT_AS,
+                                                                 address_bytes)):
+            hard = resource.getrlimit(kind)[1]  # never above a limit set on us already
+            soft = soft if hard == resource.RLIM_INFINITY else min(soft, hard)
+            resource.setrlimit(kind, (soft, hard))
         try:
             result: Any = ("ok", _decode_here(blob))
         except DracoError as exc:
@@ -190,18 +193,26 @@ def decode(blob: bytes, faces: int, max_result_bytes: int, isolate: bool = True
         os.close(read_fd)
         _child(blob, write_fd, int(seconds) + 1, _address_space() + work)
     os.close(write_fd)
+    outcome: tuple[bytes | None, str | None] | None = None
     try:
-        data = _collect(read_fd, pid, seconds, max_result_bytes + (1 << 20))
+        outcome = _collect(read_fd, pid, seconds, max_result_bytes + (1 << 20))
     finally:
         os.close(read_fd)
+        if outcome is None:  # interrupted (a signal, an alarm): the child never outlives us
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+    data, problem = outcome
+    if problem or data is None:
+        raise DracoError(problem or "the decoder sent nothing back")
     status, payload = pickle.loads(data)  # noqa: S301 - our own child's bytes
     if status != "ok":
         raise DracoError(payload)
     return payload
 
 
-def _collect(fd: int, pid: int, seconds: float, limit: int) -> bytes:
-    """The child's reply, within `seconds` and `limit` bytes; the child is reaped either way."""
+def _collect(fd: int, pid: int, seconds: float, limit: int) -> tuple[bytes | None, str | None]:
+    """(the child's reply, None), or (None, what went wrong), within `seconds` and `limit`
+    bytes; the child has been reaped when this returns."""
     chunks: list[bytes] = []
     size = 0
     deadline = time.monotonic() + seconds + 1.0
@@ -224,12 +235,12 @@ def _collect(fd: int, pid: int, seconds: float, limit: int) -> bytes:
         os.kill(pid, signal.SIGKILL)
     _, status = os.waitpid(pid, 0)
     if problem:
-        raise DracoError(problem)
-    if not chunks or (os.WIFSIGNALED(status) and not chunks):
+        return None, problem
+    if not chunks:
         why = (f"signal {os.WTERMSIG(status)}" if os.WIFSIGNALED(status)
                else f"exit status {os.WEXITSTATUS(status)}")
-        raise DracoError(f"the decoder stopped ({why}): out of time or memory, or crashed")
-    return b"".join(chunks)
+        return None, f"the decoder stopped ({why}): out of time or memory, or crashed"
+    return b"".join(chunks), None
 
 
 # --- the glTF side ------------------------------------------------------------------------------

@@ -507,7 +507,8 @@ def _exponential(words: np.ndarray) -> None:
     """2^e * m for an 8-bit signed exponent above a 24-bit signed mantissa, exactly."""
     e = (words >> 24).astype(np.int32)
     m = ((words << 8) >> 8).astype(np.float32)
-    words[:] = np.ldexp(m, e).astype(np.float32).view("<i4")
+    with np.errstate(over="ignore"):  # an exponent past float32 (unspecified): inf
+        words[:] = np.ldexp(m, e).astype(np.float32).view("<i4")
 
 
 def _color(unsigned: np.ndarray, signed: np.ndarray) -> None:

@@ -7,7 +7,10 @@ that needs it skips cleanly when it is absent, so a fresh clone without it still
 Test functions that take one of these arguments are parametrized over the corpus manifest:
 
 * ``corpus_entry``: every main file;
-* ``positive_entry``: files that must cook (not negative, not Draco/meshopt-compressed);
+* ``positive_entry``: files that must cook and that the independent reader
+  (`tests.support.gltf_reference`) decodes: not negative, not Draco/meshopt-compressed;
+* ``compressed_entry``: the Draco/meshopt-compressed files, which must cook too
+  (`tests/test_compressed.py` compares them with their uncompressed twins);
 * ``negative_entry``: files that must be rejected.
 
 Each entry is the manifest's dict plus ``"file"``, the absolute path of the main file.
@@ -24,7 +27,7 @@ from typing import Any
 
 import pytest
 
-from tests.support.gltf_reference import compressed
+from tests.support.compressed import uses_compression
 from tests.support.paths import CORPUS_DIR, SHARED_DIR
 
 _CACHE_ROOT: list[str] = []
@@ -59,7 +62,8 @@ def _manifest() -> list[dict[str, Any]]:
 
 _SELECTIONS = {
     "corpus_entry": lambda e: True,
-    "positive_entry": lambda e: not e["negative"] and not compressed(e),
+    "positive_entry": lambda e: not e["negative"] and not uses_compression(e),
+    "compressed_entry": lambda e: not e["negative"] and uses_compression(e),
     "negative_entry": lambda e: e["negative"],
 }
 

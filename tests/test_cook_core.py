@@ -275,8 +275,8 @@ def test_a_node_cycle_is_a_coded_error(tmp_path: Path) -> None:
 
 def test_a_required_extension_we_lack_is_named(tmp_path: Path) -> None:
     b = _quad_scene()
-    b.doc["extensionsRequired"] = ["KHR_draco_mesh_compression"]
-    b.doc["extensionsUsed"] = ["KHR_draco_mesh_compression"]
+    b.doc["extensionsRequired"] = ["EXT_lights_image_based"]
+    b.doc["extensionsUsed"] = ["EXT_lights_image_based"]
     _expect_error(tmp_path, b, Code.UNSUPPORTED_EXTENSION, "/extensionsRequired/0")
 
 

@@ -23,6 +23,13 @@ tens of thousands of empty objects. A third of its cases validate and render all
 which must stay UTF-8 encodable, free of control characters (text) and well-formed (JUnit).
 Each run reports the largest worker's peak resident memory.
 
+A fourth family, `--family compressed`, mutates the compressed seeds' payloads: meshopt and
+Draco bytes truncated (the declared length cut) and bit-flipped, meshopt byteStride, count,
+mode and filter rewritten, counts raised with the decoded length to match (decoded sizes
+larger than the stream holds), Draco accessors' counts, types and attribute ids changed, and
+the EXT extension renamed to KHR (a valid file). Every case must still end in success or a
+coded error within the time limit; Draco decodes run in their own bounded child process.
+
 The fuzzer cooks with `--max-elements` 2^22 and a 1 GiB memory budget: an accessor without a
 bufferView is legal glTF and is zero-filled to its declared count, so under the default limits
 a two-mutation case (delete bufferView, raise count) would legitimately allocate gigabytes.
@@ -71,6 +78,8 @@ SEEDS = (
     "SimpleMeshes/SimpleMeshes.gltf",
     "MeshPrimitiveModes/MeshPrimitiveModes.gltf",
 )
+COMPRESSED_SEEDS = ("BoxMeshopt/BoxMeshopt.gltf", "Box_Draco/Box.gltf",
+                    "Avocado_Draco/Avocado.gltf")
 SCENE_SEEDS = ("Box/Box.gltf", "SimpleInstancing/SimpleInstancing.gltf",
                "MeshPrimitiveModes/MeshPrimitiveModes.gltf")
 FUZZ_MAX_ELEMENTS = 1 << 22
@@ -328,12 +337,13 @@ class Workspace:
 _WS: Workspace | None = None
 
 
-def make_workspace(corpus: Path, root: Path) -> Workspace:
-    """Private copies of the seed folders: mutated files are written beside their buffers."""
+def make_workspace(corpus: Path, root: Path, scenes: bool = True) -> Workspace:
+    """Private copies of the seed folders: mutated files are written beside their buffers
+    (`scenes`: also cook the .hscene seeds that the mixed family rewrites)."""
     from cooker.cook import cook
 
     ws = Workspace(root=root, corpus=corpus)
-    for rel in SEEDS:
+    for rel in SEEDS + tuple(r for r in COMPRESSED_SEEDS if (corpus / r).is_file()):
         src = corpus / rel
         folder = root / Path(rel).parent
         if not folder.exists():
@@ -346,8 +356,10 @@ def make_workspace(corpus: Path, root: Path) -> Workspace:
                 if uri and not uri.startswith("data:"):
                     bufs[uri] = (src.parent / uri).read_bytes()
         ws.buffers[rel] = bufs
-    for rel in SCENE_SEEDS:
+    for rel in SCENE_SEEDS if scenes else ():
         ws.scenes[rel] = cook(corpus / rel, None)[0]
+    if (corpus / COMPRESSED_SEEDS[0]).is_file():  # compile the meshopt kernels outside any case
+        cook(corpus / COMPRESSED_SEEDS[0], None)
     return ws
 
 
@@ -561,7 +573,99 @@ def fuzz(cases: int, *, seed: int = 1, workers: int = 2, corpus: Path = DEFAULT_
                       peak)
 
 
-FAMILIES = {"mixed": make_case, "json-values": make_json_value_case}
+_MESHOPT_NAMES = ("EXT_meshopt_compression", "KHR_meshopt_compression")
+
+
+def _payloads(obj: dict[str, Any]) -> list[tuple[str, dict[str, Any], dict[str, Any] | None]]:
+    """(kind, the JSON object whose byteOffset/byteLength locate the payload, the primitive)
+    for every meshopt extension object and every Draco primitive of a seed."""
+    out: list[tuple[str, dict[str, Any], dict[str, Any] | None]] = []
+    for view in obj.get("bufferViews", []):
+        out += [("meshopt", view["extensions"][n], None) for n in _MESHOPT_NAMES
+                if n in view.get("extensions", {})]
+    for mesh in obj.get("meshes", []):
+        for prim in mesh["primitives"]:
+            ext = prim.get("extensions", {}).get("KHR_draco_mesh_compression")
+            if ext:
+                out.append(("draco", obj["bufferViews"][ext["bufferView"]], prim))
+    return out
+
+
+def _mutate_payload(obj: dict[str, Any], bufs: dict[str, bytes], rng: random.Random) -> str:
+    """One mutation of one compressed payload of `obj` (buffer bytes in `bufs` by uri)."""
+    kind, holder, prim = rng.choice(_payloads(obj))
+    offset, length = holder.get("byteOffset", 0), holder["byteLength"]
+    uri = obj["buffers"][holder["buffer"]]["uri"]
+    r = rng.random()
+    if r < 0.2:
+        holder["byteLength"] = rng.randrange(1, length)
+        return f"{kind} truncate to {holder['byteLength']}"
+    if r < 0.45:
+        b = bytearray(bufs[uri])
+        for _ in range(rng.randint(1, 4)):
+            b[offset + rng.randrange(length)] ^= 1 << rng.randrange(8)
+        bufs[uri] = bytes(b)
+        return f"{kind} flip"
+    if kind == "draco":
+        return _mutate_draco(obj, holder, prim, rng)
+    return _mutate_meshopt(obj, holder, rng)
+
+
+def _mutate_meshopt(obj: dict[str, Any], ext: dict[str, Any], rng: random.Random) -> str:
+    key = rng.choice(["byteStride", "count", "count+length", "mode", "filter", "rename"])
+    parent = next(v for v in obj["bufferViews"] if ext in v.get("extensions", {}).values())
+    if key == "rename":  # EXT -> KHR everywhere: a valid file
+        text = json.dumps(obj).replace("EXT_meshopt_compression", "KHR_meshopt_compression")
+        obj.clear()
+        obj.update(json.loads(text))
+        return "meshopt rename to KHR"
+    if key == "count+length":  # decoded size past what the stream holds, declared consistently
+        ext["count"] *= rng.choice([2, 3, 16])
+        parent["byteLength"] = ext["count"] * ext["byteStride"]
+        return f"meshopt count {ext['count']} with byteLength"
+    values = {"byteStride": [0, 1, 2, 3, 4, 6, 8, 12, 16, 20, 256, 260, -4, "4"],
+              "count": [ext["count"] + 1, ext["count"] - 1, 0, ext["count"] * 2, 2 ** 31,
+                        2 ** 40, -1, 1.5],
+              "mode": ["ATTRIBUTES", "TRIANGLES", "INDICES", "BOGUS", 0],
+              "filter": ["NONE", "OCTAHEDRAL", "QUATERNION", "EXPONENTIAL", "COLOR", "x", 1]}
+    ext[key] = rng.choice(values[key])
+    return f"meshopt {key}={ext[key]!r}"
+
+
+def _mutate_draco(obj: dict[str, Any], view: dict[str, Any], prim: dict[str, Any] | None,
+                  rng: random.Random) -> str:
+    assert prim is not None
+    ext = prim["extensions"]["KHR_draco_mesh_compression"]
+    name = rng.choice(sorted(ext["attributes"]))
+    r = rng.random()
+    if r < 0.3:
+        old = ext["attributes"][name]
+        ext["attributes"][name] = rng.choice([old + 1 if type(old) is int else 1, 99, -1, "0"])
+        return f"draco attribute id {name}={ext['attributes'][name]!r}"
+    acc = obj["accessors"][prim["indices"] if r < 0.45 else prim["attributes"][name]]
+    key = rng.choice(["count", "count", "type", "componentType", "normalized"])
+    acc[key] = rng.choice({"count": [acc["count"] + 1, acc["count"] - 1, acc["count"] * 2,
+                                     2 ** 30, 3],
+                           "type": ["SCALAR", "VEC2", "VEC4", "MAT4"],
+                           "componentType": [5120, 5121, 5122, 5123, 5125, 5126],
+                           "normalized": [True]}[key])
+    return f"draco accessor {key}={acc[key]!r}"
+
+
+def make_compressed_case(ws: Workspace, seed: int, case_id: int) -> dict[str, Any]:
+    """A compressed seed with one or two payload mutations (see the module docstring)."""
+    rng = random.Random(seed * 1_000_003 + case_id)
+    rel = rng.choice(COMPRESSED_SEEDS)
+    obj = json.loads(ws.sources[rel])
+    bufs = dict(ws.buffers[rel])
+    what = "; ".join(_mutate_payload(obj, bufs, rng) for _ in range(rng.choice([1, 1, 2])))
+    changed = {uri: data for uri, data in bufs.items() if data is not ws.buffers[rel][uri]}
+    return {"target": "validate" if rng.random() < 0.1 else "cook", "seed": rel, "what": what,
+            "main": json.dumps(obj).encode(), "buffers": changed}
+
+
+FAMILIES = {"mixed": make_case, "json-values": make_json_value_case,
+            "compressed": make_compressed_case}
 
 
 def main(argv: list[str] | None = None) -> int:
