@@ -35,6 +35,7 @@ bench: venv system-deps
 fuzz: venv
 	$(PY) -m tests.support.fuzz --cases 100000
 	$(PY) -m tests.support.fuzz --family json-values --cases 20000
+	$(PY) -m tests.support.fuzz --family compressed --cases 20000
 	$(PY) -m tests.support.scene_fuzz --cases 20000
 
 shaders: venv
