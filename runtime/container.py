@@ -65,12 +65,106 @@ def build_scene_bytes(tables: Mapping[fmt.SectionKind, np.ndarray], *, flags: in
                       input_hash: bytes) -> bytes:
     """The file bytes of a scene, refused with `SceneFormatError` if `runtime.open` would refuse
     them: the writer runs the readers' own checks, so no writer can produce a file they reject."""
-    where = "<tables to write>"
-    check_header_flags(flags, where)
     _check_kinds(tables)
-    check_tables(tables, where)
-    decode_metadata(tables[fmt.SectionKind.METADATA], where)
-    return pack(tables, flags=flags, input_hash=input_hash)
+    K = fmt.SectionKind
+    out = SceneBuffer(tables[K.VERTICES].shape[0], tables[K.INDICES].shape[0])
+    out.vertices[:] = tables[K.VERTICES].reshape(-1)
+    out.indices[:] = tables[K.INDICES].reshape(-1)
+    return bytes(out.finish({k: v for k, v in tables.items() if k not in _BULK},
+                            flags=flags, input_hash=input_hash))
+
+
+_BULK = (fmt.SectionKind.VERTICES, fmt.SectionKind.INDICES)
+"""The sections that grow with the geometry; they lead the file, so their offsets depend on
+their own sizes alone."""
+
+
+class SceneBuffer:
+    """A scene file built in place: the cook writes vertices and indices straight into the file's
+    bytes, one mesh at a time, then hands over the small tables (`finish`).
+
+    Why: the vertex and index sections are most of a file. Concatenating the meshes, then
+    packing the tables into a buffer, then copying that into `bytes` held four copies of them
+    at once; here each byte of geometry exists once (and in the mesh it is copied from, until
+    the caller drops that). Same layout as `pack`, so the same bytes.
+    """
+
+    def __init__(self, vertex_count: int, index_count: int) -> None:
+        K = fmt.SectionKind
+        vstart = fmt.align_up(TABLE_END)
+        vbytes = vertex_count * fmt.SECTION_DTYPES[K.VERTICES].itemsize
+        istart = fmt.align_up(vstart + vbytes)
+        ibytes = index_count * fmt.SECTION_DTYPES[K.INDICES].itemsize
+        self._end = istart + ibytes
+        self._bulk_counts = {K.VERTICES: vertex_count, K.INDICES: index_count}
+        self._data = bytearray(self._end)  # zero-filled: every padding byte is initialised
+        self.vertices = np.frombuffer(self._data, fmt.SECTION_DTYPES[K.VERTICES], vertex_count,
+                                      vstart)
+        """The vertex section, writable; fill it before `finish`."""
+        self.indices = np.frombuffer(self._data, fmt.SECTION_DTYPES[K.INDICES], index_count,
+                                     istart)
+        """The index section, writable; fill it before `finish`."""
+
+    def finish(self, tables: Mapping[fmt.SectionKind, np.ndarray], *, flags: int,
+               input_hash: bytes) -> bytearray:
+        """Append the other sections, check everything as `build_scene_bytes` does, write the
+        header last; return the file's bytes (this object's buffer, no copy).
+
+        `tables` holds every kind but vertices and indices. Refused with `SceneFormatError`
+        where `runtime.open` would refuse the file; the checks read the sections in the buffer,
+        so what is checked is what is written.
+        """
+        where = "<tables to write>"
+        check_header_flags(flags, where)
+        if len(input_hash) != INPUT_HASH_BYTES:
+            raise ValueError(f"input_hash must be {INPUT_HASH_BYTES} bytes (SHA-256)")
+        rest = [k for k in fmt.SECTION_DTYPES if k not in _BULK]
+        _check_kinds({**tables, fmt.SectionKind.VERTICES: self.vertices,
+                      fmt.SectionKind.INDICES: self.indices})
+        data, cursor = self._data, self._end
+        del self.vertices, self.indices, self._data  # views pin the buffer's size
+        tail = bytearray()
+        for kind in rest:
+            arr = np.ascontiguousarray(tables[kind]).reshape(-1)
+            offset = fmt.align_up(cursor)
+            tail.extend(bytes(offset - cursor))
+            tail.extend(arr.view(np.uint8).data)
+            cursor = offset + arr.nbytes
+        try:
+            data.extend(tail)  # in place where the allocator can grow the block
+        except BufferError:  # a caller still holds a view of the geometry: grow a copy
+            data = bytearray(data)
+            data.extend(tail)
+        del tail
+        counts = {k: int(tables[k].size) for k in rest}
+        counts.update(self._bulk_counts)
+        sections, views = _layout(data, counts)
+        check_tables(views, where)
+        decode_metadata(views[fmt.SectionKind.METADATA], where)
+        header = np.zeros(1, dtype=fmt.HEADER_DTYPE)
+        header[0] = (fmt.MAGIC, fmt.FORMAT_VERSION, flags, len(data), len(sections), 0,
+                     np.frombuffer(input_hash, dtype=np.uint8))
+        data[:fmt.HEADER_DTYPE.itemsize] = header.tobytes()
+        data[fmt.HEADER_DTYPE.itemsize:TABLE_END] = sections.tobytes()
+        crc = zlib.crc32(memoryview(data)[:TABLE_END])
+        data[_CRC_AT:_CRC_AT + 4] = np.uint32(crc).astype("<u4").tobytes()
+        return data
+
+
+def _layout(data: bytearray, counts: Mapping[fmt.SectionKind, int]
+            ) -> tuple[np.ndarray, dict[fmt.SectionKind, np.ndarray]]:
+    """The section table (with CRCs) and a read view per section of a file laid out as `pack`
+    lays it out, from every section's element count."""
+    sections = np.zeros(len(fmt.SECTION_DTYPES), dtype=fmt.SECTION_DTYPE)
+    views: dict[fmt.SectionKind, np.ndarray] = {}
+    cursor = TABLE_END
+    for i, (kind, dtype) in enumerate(fmt.SECTION_DTYPES.items()):
+        offset, count = fmt.align_up(cursor), counts[kind]
+        views[kind] = view = np.frombuffer(data, dtype, count, offset)
+        sections[i] = (int(kind), zlib.crc32(view.data), offset, view.nbytes, count,
+                       dtype.itemsize)
+        cursor = offset + view.nbytes
+    return sections, views
 
 
 def write_scene(path: str | os.PathLike[str], tables: Mapping[fmt.SectionKind, np.ndarray], *,
