@@ -1,7 +1,8 @@
 """Walk the default scene and produce one world matrix per placed mesh copy.
 
 Invariants:
-* The default scene is `scene`, else scene 0; a file without scenes places nothing.
+* The default scene is `scene`, else scene 0; a file without scenes places nothing. A caller
+  may choose another scene by index or name (`cook --scene`).
 * Depth-first pre-order over each root in order, children in order; iterative (an explicit stack,
   no recursion limit). A node reached twice (a cycle, or a child with two parents) is an error.
 * world = parent @ local, local = `matrix` (column-major in the JSON) or T @ R @ S, in float64.
@@ -25,6 +26,7 @@ INSTANCING = "EXT_mesh_gpu_instancing"
 # Peak bytes a cook holds per placement (world matrix, its float32 copy, the instancing TRS
 # temporaries) and per mesh instance (placement x primitive: instance and TLAS rows, world
 # boxes from 8 corners, Morton keys), measured on the resident size of cooks of 10^6 instances.
+_IDENTITY = np.eye(4)
 PLACEMENT_BYTES = 600
 INSTANCE_BYTES = 700
 
@@ -73,17 +75,44 @@ def trs_matrices(t: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
     return m
 
 
-def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, TraversalStats]:
-    """Why: instances, TLAS entries and world AABBs all derive from these placements."""
+def choose_scene(doc: Document, choice: int | str | None = None) -> int | None:
+    """The scene to walk: `choice` (an index, or a scene's name) when given, else `scene`,
+    else scene 0; None for a file without scenes (and no choice).
+
+    A choice that names no scene, or a name two scenes share, is E_REFERENCE (exit 1): the
+    option asks for something the file does not have."""
+    scenes = doc.gltf.scenes or []
+    if choice is None:
+        scene = doc.gltf.scene if doc.gltf.scene is not None else (0 if scenes else None)
+        if scene is not None and (not isinstance(scene, int) or isinstance(scene, bool)
+                                  or not 0 <= scene < len(scenes)):
+            raise doc.error(Code.REFERENCE, "/scene", f"scene {scene!r} does not exist")
+        return scene
+    if isinstance(choice, int):
+        if not 0 <= choice < len(scenes):
+            raise doc.error(Code.REFERENCE, "/scenes", f"scene {choice} was asked for; the "
+                            f"file has {len(scenes)} scene{'' if len(scenes) == 1 else 's'}")
+        return choice
+    named = [i for i, s in enumerate(scenes) if s.name == choice]
+    if len(named) != 1:
+        why = "no scene has" if not named else f"scenes {named} share"
+        raise doc.error(Code.REFERENCE, "/scenes", f"scene {choice!r} was asked for; {why} "
+                        "that name")
+    return named[0]
+
+
+def traverse(doc: Document, reader: AccessorReader,
+             choice: int | str | None = None) -> tuple[Placements, TraversalStats]:
+    """Why: instances, TLAS entries and world AABBs all derive from these placements.
+
+    `choice` picks a scene other than the default (`choose_scene`)."""
     g = doc.gltf
     nodes = g.nodes or []  # at most Limits.max_nodes: the loader checks the array before records
     scenes = g.scenes or []
-    scene = g.scene if g.scene is not None else (0 if scenes else None)
+    scene = choose_scene(doc, choice)
     empty = Placements(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)), None)
     if scene is None:
         return empty, TraversalStats(0, 0, None)
-    if not isinstance(scene, int) or not 0 <= scene < len(scenes):
-        raise doc.error(Code.REFERENCE, "/scene", f"scene {scene!r} does not exist")
     roots = scenes[scene].nodes or []
     if not isinstance(roots, list):
         raise doc.error(Code.SCHEMA, f"/scenes/{scene}/nodes", "must be an array")
@@ -99,7 +128,9 @@ def traverse(doc: Document, reader: AccessorReader) -> tuple[Placements, Travers
     copies = 0
     worlds = np.empty((len(order), 4, 4))
     for pos, (index, parent) in enumerate(order):  # pre-order: a parent's world comes first
-        worlds[pos] = locals_[index] if parent < 0 else worlds[parent] @ locals_[index]
+        # a root's world is I @ local, not local itself: the product turns -0.0 into +0.0,
+        # and the file stores the bits
+        worlds[pos] = (_IDENTITY if parent < 0 else worlds[parent]) @ locals_[index]
         node = nodes[index]
         if node.mesh is not None:
             mats, instanced = _mesh_node_worlds(doc, reader, index, node, worlds[pos],
