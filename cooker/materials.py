@@ -11,7 +11,7 @@ Names are stored UTF-8, NULs removed, truncated on a character boundary to the f
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pygltflib import NormalMaterialTexture
@@ -21,6 +21,7 @@ from runtime import format as fmt
 from .errors import Code
 from .gltf_io import Document, json_number
 from .ingest import SourcePrimitive
+from .texture_transform import TextureTransformStats, UvPlan, plan_material
 
 _ALPHA_MODES = {"OPAQUE": fmt.AlphaMode.OPAQUE, "MASK": fmt.AlphaMode.MASK,
                 "BLEND": fmt.AlphaMode.BLEND}
@@ -34,6 +35,9 @@ class MaterialInfo:
 
     has_normal_texture: bool = False
     normal_texcoord: int = 0
+    uv: UvPlan = field(default_factory=UvPlan)
+    """KHR_texture_transform: the transforms baked into the stored UVs, and the normal
+    texture's sampling space where its set is not baked (`cooker.texture_transform`)."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,7 @@ class Materials:
     table: np.ndarray
     infos: list[MaterialInfo]  # one per table row
     default: int | None  # the default material's row, None when no primitive needs it
+    transforms: TextureTransformStats = field(default_factory=TextureTransformStats)
 
     def index(self, material: int | None) -> int:
         """The table row of a primitive's glTF material (None: the default material)."""
@@ -69,6 +74,7 @@ def read_materials(doc: Document, source_meshes: list[list[SourcePrimitive]]
     needs_default = any(p.material is None and p.is_triangles for ps in source_meshes for p in ps)
     table = np.zeros(len(gl) + (1 if needs_default else 0), dtype=fmt.MATERIAL_DTYPE)
     infos: list[MaterialInfo] = []
+    transforms = TextureTransformStats()
     for i, m in enumerate(gl):
         ptr = f"/materials/{i}"
         # The loader checked each value's JSON type (alphaMode a string, doubleSided a
@@ -81,17 +87,20 @@ def read_materials(doc: Document, source_meshes: list[list[SourcePrimitive]]
         if not isinstance(m.doubleSided, bool | None):
             raise doc.error(Code.SCHEMA, f"{ptr}/doubleSided", "must be true or false")
         texcoord = _normal_texcoord(doc, ptr, m.normalTexture)
+        uv = plan_material(doc, i, transforms)
+        if texcoord >= 0:  # the set the normal map samples: the extension may override it
+            texcoord = uv.normal_set
         table[i] = (_ALPHA_MODES[mode], cutoff, 1 if m.doubleSided is True else 0, texcoord,
                     _name_bytes(m.name))
         infos.append(MaterialInfo(has_normal_texture=m.normalTexture is not None,
-                                  normal_texcoord=max(texcoord, 0)))
+                                  normal_texcoord=max(texcoord, 0), uv=uv))
     default = None
     if needs_default:
         default = len(gl)
         table[default] = (fmt.AlphaMode.OPAQUE, _DEFAULT_CUTOFF, 0, -1, b"(default)")
         infos.append(MaterialInfo())
     stats = MaterialStats(count=int(table.shape[0]), default_material_added=needs_default)
-    return Materials(table, infos, default), stats
+    return Materials(table, infos, default, transforms), stats
 
 
 def _normal_texcoord(doc: Document, ptr: str,
