@@ -74,6 +74,10 @@ class AccessorReader:
         self._indices.pop(index, None)
         self._provided[index] = source
 
+    def source_of(self, index: int) -> object | None:
+        """What `provide` made accessor `index`'s data from; None when it reads its own."""
+        return self._provided.get(index)
+
     def view_bytes(self, view_index: object, pointer: str) -> memoryview:
         """The bytes of a buffer view (decoded, for a meshopt-compressed one), bounds checked."""
         return self._buffer_view(view_index, pointer)[0]

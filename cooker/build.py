@@ -87,6 +87,15 @@ def _recover_instances(value: Any) -> str:
     return text
 
 
+def _scene(value: Any) -> int | str | None:
+    """`--scene`: an index (an integer, or a string of digits), a scene's name, or None."""
+    if value is None or (type(value) is int and value >= 0):
+        return value
+    if isinstance(value, str) and value:
+        return int(value) if value.isdecimal() else value
+    raise ValueError(f"must be a scene index >= 0 or a scene's name, got {value!r}")
+
+
 def _memory(value: Any) -> int:
     from .validate.config import parse_size
 
@@ -110,6 +119,8 @@ OPTIONS: dict[str, _Option] = {
     "recover_instances": _Option("off", parse=_recover_instances),
     "max_elements": _Option(1 << 26, minimum=1),
     "max_memory": _Option(4 << 30, parse=_memory),
+    "scene": _Option(None, parse=_scene),
+    "keep_unreferenced": _Option(False),
 }
 """The cook options a build accepts (manifest tables, `--set KEY=VALUE`): `cook`'s options with
 underscores, their defaults `cook`'s defaults. Every job carries all of them, filled in."""
@@ -188,7 +199,8 @@ def cook_options(options: Mapping[str, Any], xatlas_cache: str | None = None) ->
                        limits=Limits(max_accessor_elements=o["max_elements"],
                                      max_memory=o["max_memory"]),
                        share=ShareOptions(dedup=o["dedup"],
-                                          recover=parse_recover(o["recover_instances"])))
+                                          recover=parse_recover(o["recover_instances"])),
+                       scene=o.get("scene"), keep_unreferenced=o.get("keep_unreferenced", False))
 
 
 def cook_flags(options: Mapping[str, Any]) -> list[str]:

@@ -101,15 +101,21 @@ cli.add_command(cache_group)
               metavar="off|exact|on|TOL", callback=lambda c, p, v: _recover(v),
               help="Draw meshes that are another mesh moved, scaled or mirrored as instances "
               "of it: exact, on (1e-5) or TOL, a fraction of the mesh's diagonal.")
+@click.option("--scene", "scene", default=None, metavar="N|NAME",
+              help="Cook this scene (an index, or a scene's name)  [default: the file's "
+              "`scene`, else scene 0].")
+@click.option("--keep-unreferenced", is_flag=True, help="Also cook meshes no node of the "
+              "scene places (zero instances); by default they are not decoded.")
 @click.option("-v", "--verbose", is_flag=True, help="Print per-stage times and statistics.")
-@click.option("-q", "--quiet", is_flag=True, help="Print nothing on success.")
+@click.option("-q", "--quiet", is_flag=True, help="Print nothing on success (warnings "
+              "included).")
 def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_method: str,
              uv1: str, uv1_overwrite: bool, atlas_resolution: int, atlas_padding: int,
              atlas_texels_per_unit: float, atlas_brute_force: bool,
              atlas_max_chart_iterations: int, jobs: int, cache_dir: Path | None, no_cache: bool,
              depfile: Path | None, repair: str, normals: str, max_elements: int,
-             max_memory: int | None, no_dedup: bool, recover: float | None, verbose: bool,
-             quiet: bool) -> None:
+             max_memory: int | None, no_dedup: bool, recover: float | None,
+             scene: str | None, keep_unreferenced: bool, verbose: bool, quiet: bool) -> None:
     """Cook SOURCE (.gltf or .glb) into OUTPUT (.hscene)."""
     from .cache import default_cache_dir as default_cook_cache
     from .cook import CookOptions
@@ -136,7 +142,9 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
                               max_accessor_elements=max_elements,
                               max_memory=max_memory or Limits.max_memory),
                           share=ShareOptions(dedup=not no_dedup, recover=recover),
-                          progress=not quiet)
+                          progress=not quiet,
+                          scene=int(scene) if scene is not None and scene.isdecimal()
+                          else scene, keep_unreferenced=keep_unreferenced)
     try:
         report, _ = cached_cook(source, output, options,
                                 None if no_cache else (cache_dir or default_cook_cache()),
@@ -148,7 +156,7 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
                    f"failed the scene checker ({exc.code.value}: {exc.reason}); please report "
                    "it with the file", err=True)
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
-    for w in report.warnings:
+    for w in [] if quiet else report.warnings:  # the notices' summary line among them
         click.echo(f"warning: {_printable(str(source))}: {_printable(w)}", err=True)
     _print_report(report, source, output, verbose, quiet)
 
@@ -289,11 +297,32 @@ def inspect_summary(path: Path) -> dict[str, Any]:
             "flat_normal_primitives": int(stats.get("vertices", {}).get(
                 "flat_normal_primitives", 0)),
             "tangents": kinds,
+            "notices": _notices(s.metadata.get("notices")),
+            "scene": _count_or_none(stats.get("traverse", {}).get("scene")),
             "order": s.metadata.get("options", {}).get("order"),
             "atlases": stats.get("prepare", {}).get("atlases", {}),
             **{key: int(stats.get("share", {}).get(key, 0))
                for key in ("dedup_groups_merged", "dedup_bytes_saved", "recovered_instances")},
         }
+
+
+def _count_or_none(value: object) -> int | None:
+    """The cooked scene's index (None: the file had no scene, or the key is not a count)."""
+    return value if type(value) is int and value >= 0 else None
+
+
+def _notices(notices: object) -> dict[str, Any]:
+    """What the cook skipped or approximated (`cooker.notices`): counts and lists of names or
+    indices. Read defensively instead of through `runtime.checks.METADATA_KEYS` (whose C twin
+    every reader shares): anything else in a hand-made file's metadata is left out."""
+    if not isinstance(notices, dict):
+        return {}
+
+    def plain(v: object) -> bool:
+        return isinstance(v, str) or (type(v) is int and v >= 0)
+
+    return {k: v for k, v in notices.items()
+            if plain(v) or (isinstance(v, list) and all(plain(x) for x in v))}
 
 
 @cli.command("validate")

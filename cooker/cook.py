@@ -34,6 +34,8 @@ from .fixups import FixupOptions, apply_fixups
 from .gltf_io import Document, Limits, load
 from .ingest import SourcePrimitive, ingest
 from .materials import Materials, read_materials
+from .morph import MorphStats, pose_meshes
+from .notices import gather_notices, summary_line
 from .order import triangle_order
 from .scene_graph import traverse
 from .vertices import VertexOptions, VertexStats, build_vertices
@@ -54,6 +56,11 @@ class CookOptions:
     limits: Limits = field(default_factory=Limits)
     share: ShareOptions = field(default_factory=ShareOptions)
     progress: bool = False  # a progress bar for slow optional stages (xatlas)
+    scene: int | str | None = None
+    """The scene to cook, by index or name (None: `scene`, else scene 0)."""
+    keep_unreferenced: bool = False
+    """Cook meshes that no node of the scene places too (zero instances); by default they are
+    neither decoded nor cooked and get no BLAS."""
 
     def canonical(self) -> dict[str, Any]:
         """The output-affecting options as plain JSON values (cache keys; `recorded` is what
@@ -63,6 +70,10 @@ class CookOptions:
                **self.share.canonical()}
         if not self.share.dedup:
             out["dedup"] = False
+        if self.scene is not None:  # named only when chosen: the default's files keep bytes
+            out["scene"] = self.scene
+        if self.keep_unreferenced:
+            out["keep_unreferenced"] = True
         return out
 
     def recorded(self, deduplicated: bool) -> dict[str, Any]:
@@ -122,19 +133,28 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         if output_path is not None:
             _check_output(output_path, doc)
         reader = AccessorReader(doc)
+    with timer.stage("traverse"):
+        placements, traversal_stats = traverse(doc, reader, options.scene)
+    if traversal_stats.scene is None:
+        warnings.append("the file has no scene: its meshes are cooked with zero instances")
+    referenced = None if options.keep_unreferenced or traversal_stats.scene is None else \
+        sorted(set(placements.mesh.tolist()))
     with timer.stage("ingest"):
         source_meshes, ingest_stats = ingest(
             doc, reader, unweld_all=options.vertex.tangents == "always"
-            or options.fixups.normals == "flat")
-    with timer.stage("traverse"):
-        placements, traversal_stats = traverse(doc, reader)
-    if traversal_stats.scene is None:
-        warnings.append("the file has no scene: its meshes are cooked with zero instances")
+            or options.fixups.normals == "flat", meshes=referenced)
+        source_meshes, placements, morph_stats = pose_meshes(doc, reader, source_meshes,
+                                                             placements)
 
     with timer.stage("fixups"):
         fixup_stats = apply_fixups(source_meshes, options.fixups, progress=options.progress)
     materials, material_stats = read_materials(doc, source_meshes)
     parts = _cook_primitives(source_meshes, materials, options, timer)
+    notices = gather_notices(doc, placements, ingest_stats, materials.transforms)
+    if notices:
+        warnings.append(summary_line(notices, {u["material"]: u.get("name", "")
+                                               for u in materials.transforms.unbaked}))
+
 
     with timer.stage("compile"), _coded_limits(doc):
         meshes = mesh_table(parts.mesh_rows, parts.vertices, parts.indices)
@@ -173,6 +193,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         "stats": stats,
         "primitives": parts.vertex_stats.records,
         "warnings": warnings,
+        **_optional_records(doc, referenced, morph_stats, materials, notices),
     }
     K = fmt.SectionKind
     section_tables = {
@@ -192,6 +213,25 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
                 raise output_error(os.fspath(output_path), exc) from None
     return data, CookReport(source=str(input_path), file_bytes=len(data), stats=stats,
                             timings=timer.timings, warnings=warnings)
+
+
+def _optional_records(doc: Document, referenced: list[int] | None, morph: MorphStats,
+                      materials: Materials, notices: dict[str, Any]) -> dict[str, Any]:
+    """Metadata keys that exist only where their feature did something, so that the files of
+    assets without it keep their bytes: the meshes left out as unreferenced, the morph poses,
+    the baked texture transforms and the notices (`cooker.notices`)."""
+    out: dict[str, Any] = {}
+    n_meshes = len(doc.gltf.meshes or [])
+    if referenced is not None and len(referenced) < n_meshes:
+        kept = set(referenced)
+        out["unreferenced_meshes"] = [m for m in range(n_meshes) if m not in kept]
+    if morph.as_metadata():
+        out["morph"] = morph.as_metadata()
+    if materials.transforms.as_metadata():
+        out["texture_transforms"] = materials.transforms.as_metadata()
+    if notices:
+        out["notices"] = notices
+    return out
 
 
 def _bounded_metadata(doc: Document, metadata: dict[str, Any]) -> np.ndarray:
@@ -273,7 +313,7 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
     """vertices -> weld -> order for every triangle primitive, in glTF mesh/primitive order."""
     out = _CookedPrimitives()
     wstats = out.weld_stats
-    for prims in source_meshes:
+    for group, prims in enumerate(source_meshes):  # a glTF mesh, or a further morph pose
         for src in prims:
             if not src.is_triangles:
                 continue
@@ -281,6 +321,8 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
             with timer.stage("vertices"):
                 verts, tri = build_vertices(src, materials.infos[mat], options.vertex,
                                             out.vertex_stats)
+                if group != src.mesh:
+                    out.vertex_stats.records[-1]["group"] = group
             with timer.stage("weld"):
                 wstats.input_vertices += int(verts.shape[0])
                 verts, tri, dropped = weld(verts, tri)
@@ -290,7 +332,7 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
                 if options.order == "morton" and tri.shape[0] > 1:
                     tri = tri[triangle_order(verts["position"], tri)]
                     verts, tri = compact_first_use(verts, tri)
-            out.mesh_rows.append(mesh_row(src.mesh, src.primitive, mat, verts, tri))
+            out.mesh_rows.append(mesh_row(group, src.primitive, mat, verts, tri))
             out.vertices.append(verts)
             out.indices.append(tri.astype(np.uint32).reshape(-1))
         out.mesh_base.append(len(out.mesh_rows))

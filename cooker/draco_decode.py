@@ -273,9 +273,43 @@ def decode_draco(doc: Any, reader: Any, ptr: str, prim: Any) -> None:
         decode_primitive(doc, reader, ptr, prim, ext)
 
 
+def predecode(doc: Any, reader: Any) -> set[int]:
+    """Decode every Draco primitive into `reader` ahead of the primitives' own reading, and
+    return every accessor a Draco primitive maps (indices and mapped attributes).
+
+    Why validate needs it: it checks every accessor's data and bounds before reading the
+    primitives. A Draco accessor has no data of its own, and its declared min/max describe
+    what the encoder was given, before Draco's lossy quantization: such an accessor is checked
+    through its primitive (E_DRACO and the primitive checks), not by bounds. A blob that does
+    not decode is left to the primitive's own reading, which reports why."""
+    from .errors import CookError
+
+    mapped: set[int] = set()
+    for m, mesh in enumerate(doc.gltf.meshes or []):
+        for p, prim in enumerate(mesh.primitives or []):
+            ext = (prim.extensions or {}).get(EXTENSION) if isinstance(
+                prim.extensions, dict) else None
+            if not isinstance(ext, dict):
+                continue
+            attrs = prim.attributes if isinstance(prim.attributes, dict) else vars(
+                prim.attributes)
+            names = ext.get("attributes") if isinstance(ext.get("attributes"), dict) else {}
+            mapped.update(a for a in [prim.indices, *(attrs.get(n) for n in names)]
+                          if type(a) is int)
+            try:
+                decode_draco(doc, reader, f"/meshes/{m}/primitives/{p}", prim)
+            except CookError:
+                pass
+    return mapped
+
+
 def decode_primitive(doc: Any, reader: Any, ptr: str, prim: Any, ext: dict[str, Any]) -> None:
-    """Decode the primitive's blob and hand its arrays to `reader` as the accessors' data."""
+    """Decode the primitive's blob and hand its arrays to `reader` as the accessors' data
+    (once: a primitive whose indices already hold this blob's decode is not decoded again)."""
     eptr = f"{ptr}/extensions/{EXTENSION}"
+    key = ("draco", ext["bufferView"])
+    if type(prim.indices) is int and reader.source_of(prim.indices) == key:
+        return
     raw_attrs = prim.attributes if isinstance(prim.attributes, dict) else vars(prim.attributes)
     targets: dict[int, tuple[str, int]] = {}  # unique id -> (semantic, accessor)
     for name, uid in ext["attributes"].items():
@@ -311,7 +345,6 @@ def decode_primitive(doc: Any, reader: Any, ptr: str, prim: Any, ext: dict[str, 
         faces, attrs = decode(blob, header.faces, 4 * result_bytes)
     except DracoError as exc:
         raise doc.error(Code.DRACO, eptr, str(exc)) from None
-    key = ("draco", ext["bufferView"])
     reader.provide(prim.indices, _indices(doc, ptr, accessors[prim.indices], faces, n_idx), key)
     for uid, (name, acc) in targets.items():
         apt = f"{eptr}/attributes/{name}"

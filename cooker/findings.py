@@ -63,8 +63,12 @@ CODES: dict[str, tuple[Severity, str]] = {
     "W_EXTENSION_IGNORED": (_W, "extensionsUsed names an extension the cooker does not read"),
     "W_MIXED_DOUBLE_SIDED": (_W, "a mesh (BLAS group) mixes single- and double-sided materials"),
     "W_EMPTY_GROUP": (_W, "a mesh with no triangles left: it gets no BLAS and is not traced"),
+    "W_SKIN_BIND_POSE": (_W, "a placed mesh is skinned: the cooker cooks it in its bind pose"),
+    "W_TEXTURE_TRANSFORM_UNBAKED": (_W, "a material's textures on one UV set carry different "
+                                    "KHR_texture_transforms: the UVs stay as stored, tangents "
+                                    "follow the normal texture's"),
     "I_FLAT_NORMALS": (_I, "a triangle primitive without NORMAL: flat normals will be generated"),
-    "I_UNUSED_MESH": (_I, "a mesh that no node of the default scene places"),
+    "I_UNUSED_MESH": (_I, "a mesh that no node of the default scene places (not cooked)"),
     "I_UNUSED_ACCESSOR": (_I, "an accessor that nothing references"),
     "I_MIRRORED_INSTANCE": (_I, "placements with a negative determinant (TLAS flips facing)"),
     # Cooked-file checks: the refusals of runtime.checks, then the bounds only validate checks.

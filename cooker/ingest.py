@@ -15,7 +15,7 @@ thousand primitives that each reuse one large accessor (decoded once, cooked a t
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -82,22 +82,27 @@ PrimitiveErrorHandler = Callable[[str, CookError], None]
 
 
 def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandler | None = None,
-           *, unweld_all: bool = False) -> tuple[list[list[SourcePrimitive]], IngestStats]:
+           *, unweld_all: bool = False, meshes: Collection[int] | None = None
+           ) -> tuple[list[list[SourcePrimitive]], IngestStats]:
     """All primitives of all meshes, grouped per glTF mesh, in source order.
 
     Without `on_error` the first bad primitive stops the cook (its `CookError` propagates). With
     it, each bad primitive is handed to `on_error` and left out, so that a validator reports
     every broken primitive, not only the first. `unweld_all` says that the cook's options
     unweld and generate tangents for every primitive (flat normals, `--tangents always`): the
-    memory estimate then counts corners everywhere.
+    memory estimate then counts corners everywhere. `meshes` (None: all) names the meshes to
+    read: the others are neither charged nor decoded and come back with no primitives (a mesh
+    no node of the cooked scene places).
     """
     stats = IngestStats()
     n_materials = len(doc.gltf.materials or [])
-    charge_plan(doc, reader, unweld_all)
-    meshes: list[list[SourcePrimitive]] = []
+    wanted = None if meshes is None else frozenset(meshes)
+    charge_plan(doc, reader, unweld_all, wanted)
+    out: list[list[SourcePrimitive]] = []
     for m, mesh in enumerate(doc.gltf.meshes or []):
         prims: list[SourcePrimitive] = []
-        for p, prim in enumerate(mesh.primitives or []):
+        for p, prim in enumerate(mesh.primitives or [] if wanted is None or m in wanted
+                                 else []):
             stats.primitives += 1
             try:
                 src = read_primitive(doc, reader, m, p, prim, n_materials, stats)
@@ -120,15 +125,16 @@ def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandle
             else:
                 stats.triangle_primitives += 1
                 stats.source_triangles += int(src.triangles.shape[0])
-        meshes.append(prims)
-    return meshes, stats
+        out.append(prims)
+    return out, stats
 
 
 def primitive_pointer(mesh: int, primitive: int) -> str:
     return f"/meshes/{mesh}/primitives/{primitive}"
 
 
-def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False) -> None:
+def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False,
+                meshes: Collection[int] | None = None) -> None:
     """Charge every primitive's estimated cook to the budget before anything is decoded.
 
     Once per document and primitive: `validate` charges it before decoding every accessor and
@@ -136,6 +142,8 @@ def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False)
     assert doc.budget is not None
     materials = doc.gltf.materials or []
     for m, mesh in enumerate(doc.gltf.meshes or []):
+        if meshes is not None and m not in meshes:
+            continue
         for p, prim in enumerate(mesh.primitives or []):
             try:
                 cost = plan_bytes(reader, m, p, prim, materials, unweld_all)

@@ -11,6 +11,7 @@ finding aggregates all occurrences in one primitive under one pointer.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any
 
 import numpy as np
@@ -28,10 +29,15 @@ ZERO_AREA_RELATIVE = float(np.finfo(np.float32).eps)
 """|cross(e1, e2)| <= eps * longest_edge^2: collinear within float32 resolution."""
 
 
-def check_accessors(doc: Document, reader: AccessorReader, out: Findings) -> None:
+def check_accessors(doc: Document, reader: AccessorReader, out: Findings,
+                    draco: Collection[int] = ()) -> None:
     """Decode every accessor; report decode errors (except type rules, which apply only where
-    geometry uses the accessor) and declared min/max that differ from the data."""
+    geometry uses the accessor) and declared min/max that differ from the data. `draco`:
+    accessors whose data is a Draco blob's decode, checked through their primitive instead
+    (see `draco_decode.predecode`)."""
     for i, acc in enumerate(doc.raw_json.get("accessors", [])):
+        if i in draco:
+            continue
         try:
             raw = reader.raw(i, f"/accessors/{i}")
         except CookError as exc:

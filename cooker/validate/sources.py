@@ -22,6 +22,7 @@ import numpy as np
 
 from ..accessors import AccessorReader
 from ..cook import CookOptions, cook
+from ..draco_decode import predecode
 from ..errors import Code, CookError
 from ..findings import Findings
 from ..gltf_io import SUPPORTED_EXTENSIONS, Document, load, resolve_inside
@@ -93,7 +94,8 @@ def _validate_document(doc: Document, out: Findings) -> None:
     _check_images(doc, out)
     reader = AccessorReader(doc)
     charge_plan(doc, reader)  # what the cook will hold, refused before any accessor is decoded
-    check_accessors(doc, reader, out)
+    draco = predecode(doc, reader)  # Draco accessors hold their blob's decode
+    check_accessors(doc, reader, out, draco)
     meshes = read_primitives(doc, reader, out)
     for prims in meshes:
         for src in prims:
