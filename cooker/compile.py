@@ -26,7 +26,7 @@ import numpy as np
 
 from runtime import format as fmt
 
-from .group_rows import group_rows
+from .group_rows import COMPILED_MIN_ROWS, group_rows
 from .order import morton_order
 from .scene_graph import Placements
 
@@ -169,7 +169,18 @@ def mesh_table(rows: list[tuple], vertex_parts: list[np.ndarray],
 
 def world_aabbs(local_min: np.ndarray, local_max: np.ndarray, transforms: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """World boxes of local boxes under (N,4,4) transforms: 8 corners, float64, outward to f32."""
+    """World boxes of local boxes under (N,4,4) transforms: 8 corners, float64, outward to f32.
+
+    From `COMPILED_MIN_ROWS` boxes one compiled loop (`cooker.kernels.world_boxes`) does the
+    same float64 operations in the same order, with no (N, 3, 3) temporaries: the same bytes.
+    """
+    if local_min.shape[0] >= COMPILED_MIN_ROWS:
+        from . import kernels
+
+        out_lo = np.empty((local_min.shape[0], 3), np.float32)
+        out_hi = np.empty((local_min.shape[0], 3), np.float32)
+        kernels.world_boxes(local_min, local_max, transforms, out_lo, out_hi)
+        return out_lo, out_hi
     lo = local_min.astype(np.float64)
     hi = local_max.astype(np.float64)
     m = transforms.astype(np.float64)

@@ -15,8 +15,12 @@ Invariants:
 * Exact whatever the hash does: rows are sorted by a hash, rows that share a hash are compared
   in full, and the rows of any run of equal hashes that holds different rows (a collision) are
   grouped by an exact sort of their bytes instead.
-Work is a handful of whole-array passes plus one argsort of the hashes; the only Python loop
-runs over the row's 8-byte words, not over rows.
+Two implementations, one result: from `COMPILED_MIN_ROWS` rows the compiled kernels of
+`cooker.kernels` hash every row, group the hashes in one pass over a table sized by the groups,
+and prove every row equal to its group's first row (a hash collision or a hostile input that
+exhausts the probe budget falls back to the sort below, so the result never rests on the hash).
+Below that, and as that fallback, `group_rows_sorted`: a handful of whole-array numpy passes
+plus one sort of the hashes; its only Python loop runs over the row's 8-byte words.
 """
 
 from __future__ import annotations
@@ -26,6 +30,13 @@ import numpy as np
 _SEED = np.uint64(0xCBF29CE484222325)
 _MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)  # 2^64 / golden ratio: spreads every input bit
 _SHIFT = np.uint64(29)
+COMPILED_MIN_ROWS = 1 << 16
+"""From this many rows the compiled kernels run: below, numpy takes milliseconds, less than
+loading the compiler's cache costs a fresh process (about a second, measured by
+benchmarks/bench_kernels.py)."""
+PROBE_BUDGET_PER_ROW = 8
+"""Table probes allowed per row before the compiled grouping gives up for the sort (a well
+spread hash averages under 1.5 at the table's load of at most 1/2)."""
 
 
 def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -40,6 +51,41 @@ def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     words = _row_words(columns)
+    if n >= COMPILED_MIN_ROWS:
+        found = _group_compiled(words)
+        if found is not None:
+            return found
+    return _group_sorted(words)
+
+
+def group_rows_sorted(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`group_rows` by the numpy sort alone, whatever the size (the compiled path's fallback and
+    its yardstick in tests and benchmarks)."""
+    if not columns:
+        raise ValueError("group_rows needs at least one column")
+    if columns[0].shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return _group_sorted(_row_words(columns))
+
+
+def _group_compiled(words: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The compiled grouping, or None where it cannot prove its result (then sort)."""
+    from . import kernels
+
+    n = words.shape[0]
+    hashes = np.empty(n, dtype=np.uint64)
+    kernels.row_hashes(words, hashes)
+    first = np.empty(n, dtype=np.int64)
+    ids = np.empty(n, dtype=np.int64)
+    groups = kernels.group_hashes(hashes, first, ids, PROBE_BUDGET_PER_ROW * n)
+    if groups < 0 or not kernels.rows_match(words, first, ids):
+        return None
+    return first[:groups].copy(), ids
+
+
+def _group_sorted(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy grouping of (N > 0, W) words: sort by hash, compare neighbours, regroup clashes."""
+    n = words.shape[0]
     # Sort (hash, row) packed in one u64: the row index takes the low bits, the hash the rest.
     # A plain sort of values is ~3x faster than an argsort, and rows come out in index order
     # within each run of equal hashes, so a run's first row is its smallest.

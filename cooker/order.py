@@ -7,12 +7,15 @@ makes neighbours in memory neighbours in space for every builder.
 
 Invariants: 10 bits per axis (30-bit codes) over the set's own bounding box; ties keep input order
 (stable sort), so the permutation depends only on the input; a flat or empty box is handled (an
-axis of zero extent maps to code 0).
+axis of zero extent maps to code 0). From `COMPILED_MIN_ROWS` elements the codes, centroids and
+a stable radix sort are compiled loops (`cooker.kernels`) giving the same permutation as numpy.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from .group_rows import COMPILED_MIN_ROWS
 
 BITS = 10
 
@@ -27,16 +30,28 @@ def _spread_bits(v: np.ndarray) -> np.ndarray:
     return v
 
 
-def morton_codes(points: np.ndarray) -> np.ndarray:
-    """(N, 3) points -> (N,) uint64 30-bit Morton codes relative to the points' bounds."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if p.shape[0] == 0:
-        return np.zeros(0, dtype=np.uint64)
+def _quantisation(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, scale) per axis: code = floor((x - lo) * scale), 0 on an axis of no finite extent."""
     lo, hi = p.min(axis=0), p.max(axis=0)
     with np.errstate(over="ignore", invalid="ignore"):  # float32-range extents can overflow
         extent = hi - lo
         finite = np.isfinite(extent) & (extent > 0)
         scale = np.where(finite, ((1 << BITS) - 1) / np.where(finite, extent, 1.0), 0.0)
+    return lo, scale
+
+
+def morton_codes(points: np.ndarray) -> np.ndarray:
+    """(N, 3) points -> (N,) uint64 30-bit Morton codes relative to the points' bounds."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] == 0:
+        return np.zeros(0, dtype=np.uint64)
+    if p.shape[0] >= COMPILED_MIN_ROWS:
+        from . import kernels
+
+        p = np.ascontiguousarray(p)
+        return kernels.morton_keys(p, *kernels.quantisation(p)).astype(np.uint64)
+    lo, scale = _quantisation(p)
+    with np.errstate(over="ignore", invalid="ignore"):
         q = np.nan_to_num(np.floor((p - lo) * scale), nan=0.0, posinf=0.0, neginf=0.0)
     q = np.clip(q, 0, (1 << BITS) - 1).astype(np.uint64)
     return (_spread_bits(q[:, 0]) << np.uint64(2)) | (_spread_bits(q[:, 1]) << np.uint64(1)) \
@@ -46,13 +61,20 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
 def morton_order(points: np.ndarray) -> np.ndarray:
     """Stable permutation that sorts `points` along the Morton curve.
 
-    The sort key is (code << 34) | input position, unique per element, so numpy's fast
-    unstable sort gives exactly the stable order (a stable sort is ~4x slower here).
+    Compiled: a stable LSD radix sort of the 30-bit codes (three 10-bit passes). numpy: the sort
+    key is (code << 34) | input position, unique per element, so numpy's fast unstable sort
+    gives exactly the stable order (a stable sort is ~4x slower here).
     """
-    n = np.asarray(points).reshape(-1, 3).shape[0]
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = p.shape[0]
+    if n >= COMPILED_MIN_ROWS:
+        from . import kernels
+
+        p = np.ascontiguousarray(p)
+        return kernels.stable_radix_order(kernels.morton_keys(p, *kernels.quantisation(p)))
     if n >= 1 << 34:
-        return np.argsort(morton_codes(points), kind="stable")
-    key = (morton_codes(points) << np.uint64(34)) | np.arange(n, dtype=np.uint64)
+        return np.argsort(morton_codes(p), kind="stable")
+    key = (morton_codes(p) << np.uint64(34)) | np.arange(n, dtype=np.uint64)
     return np.argsort(key)
 
 
@@ -60,5 +82,10 @@ def triangle_order(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Permutation of triangles by the Morton code of their centroids."""
     if triangles.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
+    if triangles.shape[0] >= COMPILED_MIN_ROWS:
+        from . import kernels
+
+        return morton_order(kernels.centroids(np.asarray(positions),
+                                              np.ascontiguousarray(triangles)))
     centroids = positions.astype(np.float64)[triangles].mean(axis=1)
     return morton_order(centroids)

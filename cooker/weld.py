@@ -7,13 +7,15 @@ Invariants:
   distinct vertices survive even when their area is zero: the weld has no tolerance to hide behind.
 * Triangle order and each triangle's corner order are kept. Output vertices are in first-use
   order of the surviving triangles, and vertices no triangle uses are not kept.
+* From `COMPILED_MIN_ROWS` corners the triangle pass is one compiled loop (`cooker.kernels`);
+  below, numpy. Both give the same arrays (tests/test_kernels.py).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .group_rows import group_rows
+from .group_rows import COMPILED_MIN_ROWS, group_rows
 
 
 def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -21,6 +23,13 @@ def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.nd
     if triangles.shape[0] == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64), 0
     first, inverse = group_rows(vertices)
+    if triangles.size >= COMPILED_MIN_ROWS:
+        from . import kernels
+
+        # One pass: corners through the groups, collapsed triangles dropped, first-use order.
+        order, tri, kept = kernels.first_use(inverse, np.ascontiguousarray(triangles),
+                                             first.shape[0], True)
+        return take_rows(vertices, first[order]), tri, int(triangles.shape[0] - kept)
     tri = inverse[triangles]
     keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
     dropped = int(triangles.shape[0] - np.count_nonzero(keep))
@@ -39,6 +48,13 @@ def compact_first_use(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.n
     flat = triangles.reshape(-1)
     if flat.size == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64)
+    if flat.size >= COMPILED_MIN_ROWS:
+        from . import kernels
+
+        ids = np.arange(vertices.shape[0], dtype=np.int64)
+        order, tri, _ = kernels.first_use(ids, np.ascontiguousarray(triangles).reshape(-1, 3),
+                                          vertices.shape[0], False)
+        return take_rows(vertices, order), tri
     first_pos = np.full(vertices.shape[0], np.iinfo(np.int64).max, dtype=np.int64)
     np.minimum.at(first_pos, flat, np.arange(flat.size, dtype=np.int64))
     used = np.nonzero(first_pos != np.iinfo(np.int64).max)[0]

@@ -1,0 +1,349 @@
+"""Compiled loops (numba) of the cooker's whole-array algorithms: exact row grouping, the weld's
+triangle pass, Morton codes with a radix sort, and world boxes.
+
+Why compiled: each of these is one pass over its input in a loop, where numpy needs a sort
+(grouping, Morton order) or several float64 temporaries per element (world boxes). This module
+imports numba; `cooker.group_rows`, `cooker.weld`, `cooker.order` and `cooker.compile` import it
+on first use, and only for inputs large enough to repay loading the compiler.
+
+Invariants (each caller's module states what its results mean; these are the loops' own):
+* Every kernel gives bit for bit what its numpy counterpart gives (tests/support/
+  kernel_reference.py holds those): same float operations in the same order, IEEE semantics
+  (no fastmath), so cooked files do not change.
+* `group_hashes` groups rows by their 64-bit hash alone; `rows_match` then proves every row
+  equal to its group's first row, and the caller falls back to an exact sort where it does not
+  (a collision) or where probing exceeded its budget (hostile hashes): exactness never rests
+  on the hash.
+* Outputs are preallocated by the caller or returned fresh; no kernel keeps state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.jit import jit
+
+_MIX_WORDS = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9,
+                       0xD6E8FEB86659FD93, 0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53,
+                       0x27D4EB2F165667C5, 0x94D049BB133111EB], dtype=np.uint64)
+_M1 = np.uint64(0xD6E8FEB86659FD93)
+_M2 = np.uint64(0xBF58476D1CE4E5B9)
+_S29 = np.uint64(29)
+_S32 = np.uint64(32)
+_RECENT_BITS = 14  # direct-mapped table of recently seen hashes: 2^14 x 16 B, in L2
+_FIRST_TABLE_BITS = 12
+
+
+# --------------------------------------------------------------------------- row grouping
+
+
+@jit
+def row_hashes(words: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """64-bit hash of each row of (N, W) uint64 words: every word mixed on its own (the
+    multiplies are independent, so they overlap), summed, and the sum mixed again."""
+    n, w = words.shape
+    for i in range(n):
+        acc = np.uint64(w)
+        for k in range(w):
+            x = words[i, k] + _MIX_WORDS[k & 7]
+            x ^= x >> _S32
+            x *= _M1
+            acc += x ^ (x >> _S29)
+        acc ^= acc >> _S32
+        acc *= _M2
+        acc ^= acc >> _S29
+        out[i] = acc
+
+
+@jit
+def _grown(table: np.ndarray, bits: int) -> np.ndarray:  # pragma: no cover - compiled
+    """The open-addressing table rehashed into twice the slots."""
+    new = np.zeros((1 << (bits + 1), 2), np.uint64)
+    mask = (1 << (bits + 1)) - 1
+    shift = np.uint64(64 - bits - 1)
+    for s in range(table.shape[0]):
+        if table[s, 1] != 0:
+            slot = np.int64(table[s, 0] >> shift)
+            while new[slot, 1] != 0:
+                slot = (slot + 1) & mask
+            new[slot, 0] = table[s, 0]
+            new[slot, 1] = table[s, 1]
+    return new
+
+
+@jit
+def group_hashes(hashes: np.ndarray, first: np.ndarray, ids: np.ndarray,
+                 probe_budget: int) -> int:  # pragma: no cover - compiled
+    """Number rows by first appearance of their hash: ``ids[i]`` is the group of row i,
+    ``first[g]`` the first row of group g; returns the group count, or -1 once the table
+    probes exceed `probe_budget` (many distinct hashes on one slot run: hostile input).
+
+    A small direct-mapped table of recent hashes answers most repeats (a mesh's corners repeat
+    near each other) from L2; the open-addressing table (hash, group + 1) grows with the group
+    count, not the row count, so it stays as small as the distinct rows allow.
+    """
+    n = hashes.shape[0]
+    bits = _FIRST_TABLE_BITS
+    table = np.zeros((1 << bits, 2), np.uint64)
+    mask = (1 << bits) - 1
+    shift = np.uint64(64 - bits)
+    rmask = np.uint64((1 << _RECENT_BITS) - 1)
+    recent = np.zeros((1 << _RECENT_BITS, 2), np.uint64)
+    groups = 0
+    probes = 0
+    for i in range(n):
+        h = hashes[i]
+        r = np.int64(h & rmask)
+        if recent[r, 0] == h and recent[r, 1] != 0:
+            ids[i] = np.int64(recent[r, 1]) - 1
+            continue
+        slot = np.int64(h >> shift)
+        while True:
+            probes += 1
+            tag = table[slot, 1]
+            if tag == 0:
+                g = groups
+                table[slot, 0] = h
+                table[slot, 1] = np.uint64(g + 1)
+                first[g] = i
+                groups += 1
+                if 2 * groups > (1 << bits):
+                    table = _grown(table, bits)
+                    bits += 1
+                    mask = (1 << bits) - 1
+                    shift = np.uint64(64 - bits)
+                break
+            if table[slot, 0] == h:
+                g = np.int64(tag) - 1
+                break
+            slot = (slot + 1) & mask
+        if probes > probe_budget:
+            return -1
+        ids[i] = g
+        recent[r, 0] = h
+        recent[r, 1] = np.uint64(g + 1)
+    return groups
+
+
+@jit
+def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray
+               ) -> bool:  # pragma: no cover - compiled
+    """True iff every row's words equal those of its group's first row (branch-free compare)."""
+    n, w = words.shape
+    differ = np.uint64(0)
+    for i in range(n):
+        r = first[ids[i]]
+        for k in range(w):
+            differ |= words[i, k] ^ words[r, k]
+    return differ == 0
+
+
+# --------------------------------------------------------------------------- weld
+
+
+@jit
+def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapsed: bool
+              ) -> tuple[np.ndarray, np.ndarray, int]:  # pragma: no cover - compiled
+    """One pass over the triangles: corners mapped through `ids`, a triangle dropped when two
+    of its corners land on one group (if `drop_collapsed`), survivors renumbered in order of
+    first use. Returns (group of each output vertex, (T', 3) int64 triangles, T')."""
+    t = triangles.shape[0]
+    remap = np.full(groups, -1, np.int64)
+    order = np.empty(groups, np.int64)
+    out = np.empty((t, 3), np.int64)
+    used = 0
+    kept = 0
+    for i in range(t):
+        a = ids[triangles[i, 0]]
+        b = ids[triangles[i, 1]]
+        c = ids[triangles[i, 2]]
+        if drop_collapsed and (a == b or b == c or a == c):
+            continue
+        for j, g in enumerate((a, b, c)):
+            v = remap[g]
+            if v < 0:
+                v = used
+                remap[g] = v
+                order[v] = g
+                used += 1
+            out[kept, j] = v
+        kept += 1
+    return order[:used], out[:kept], kept
+
+
+# --------------------------------------------------------------------------- Morton order
+
+
+@jit
+def _spread(v: np.uint64) -> np.uint64:  # pragma: no cover - compiled
+    v &= np.uint64(0x3FF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x030000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x0300F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x030C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x09249249)
+    return v
+
+
+@jit
+def _quantise(x: float, lo: float, scale: float) -> np.uint64:  # pragma: no cover - compiled
+    """numpy's ``clip(nan_to_num(floor((x - lo) * scale), 0, 0, 0), 0, 1023)``, one value."""
+    q = np.floor((x - lo) * scale)
+    if not (q > 0.0):  # NaN and -inf map to 0 (nan_to_num), as do negatives (clip)
+        return np.uint64(0)
+    if q >= 1023.0:  # +inf maps to 0 (nan_to_num's posinf=0) ...
+        return np.uint64(0) if q == np.inf else np.uint64(1023)
+    return np.uint64(q)
+
+
+@jit
+def morton_keys(points: np.ndarray, lo: np.ndarray, scale: np.ndarray
+                ) -> np.ndarray:  # pragma: no cover - compiled
+    """(N,) uint32 30-bit codes of (N, 3) float64 points, quantised as `cooker.order` does."""
+    n = points.shape[0]
+    out = np.empty(n, np.uint32)
+    for i in range(n):
+        qx = _quantise(points[i, 0], lo[0], scale[0])
+        qy = _quantise(points[i, 1], lo[1], scale[1])
+        qz = _quantise(points[i, 2], lo[2], scale[2])
+        out[i] = np.uint32((_spread(qx) << np.uint64(2)) | (_spread(qy) << np.uint64(1))
+                           | _spread(qz))
+    return out
+
+
+@jit
+def centroids(positions: np.ndarray, triangles: np.ndarray
+              ) -> np.ndarray:  # pragma: no cover - compiled
+    """(T, 3) float64 centroids, as numpy's ``positions.astype(f64)[tri].mean(axis=1)``:
+    ((p0 + p1) + p2) / 3 per coordinate."""
+    t = triangles.shape[0]
+    out = np.empty((t, 3), np.float64)
+    for i in range(t):
+        a, b, c = triangles[i, 0], triangles[i, 1], triangles[i, 2]
+        for j in range(3):
+            out[i, j] = ((np.float64(positions[a, j]) + np.float64(positions[b, j]))
+                         + np.float64(positions[c, j])) / 3.0
+    return out
+
+
+@jit
+def quantisation(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    """`cooker.order._quantisation` in one pass: per axis the bounds (NaN where the axis holds a
+    NaN, as numpy's min and max give) and ``1023 / extent``, 0 without a finite extent."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    nan = np.zeros(3, np.bool_)
+    for i in range(points.shape[0]):
+        for j in range(3):
+            x = points[i, j]
+            if x < lo[j]:
+                lo[j] = x
+            if x > hi[j]:
+                hi[j] = x
+            if x != x:
+                nan[j] = True
+    scale = np.zeros(3)
+    for j in range(3):
+        if nan[j]:
+            lo[j] = np.nan
+            hi[j] = np.nan
+        extent = hi[j] - lo[j]
+        if np.isfinite(extent) and extent > 0.0:
+            scale[j] = 1023.0 / extent
+    return lo, scale
+
+
+@jit
+def stable_radix_order(keys: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """The stable argsort of (N,) uint32 keys below 2^30: three LSD passes of 10 bits. LSD radix
+    passes are stable, so ties keep input order, exactly as ``argsort(kind="stable")``."""
+    n = keys.shape[0]
+    count = np.zeros((3, 1025), np.int64)
+    for i in range(n):  # every pass's histogram from one read of the keys
+        k = keys[i]
+        count[0, (k & 1023) + 1] += 1
+        count[1, ((k >> 10) & 1023) + 1] += 1
+        count[2, ((k >> 20) & 1023) + 1] += 1
+    for d in range(3):
+        for b in range(1024):
+            count[d, b + 1] += count[d, b]
+    order = np.empty(n, np.int64)
+    tmp = np.empty(n, np.int64)
+    k_cur = np.empty(n, np.uint32)
+    k_tmp = np.empty(n, np.uint32)
+    for i in range(n):  # pass 1 reads the input order directly
+        b = keys[i] & 1023
+        dst = count[0, b]
+        count[0, b] = dst + 1
+        order[dst] = i
+        k_cur[dst] = keys[i]
+    for d in (1, 2):
+        shift = 10 * d
+        for i in range(n):
+            b = (k_cur[i] >> shift) & 1023
+            dst = count[d, b]
+            count[d, b] = dst + 1
+            tmp[dst] = order[i]
+            k_tmp[dst] = k_cur[i]
+        order, tmp = tmp, order
+        k_cur, k_tmp = k_tmp, k_cur
+    return order
+
+
+# --------------------------------------------------------------------------- world boxes
+
+
+@jit
+def _stepped(bits: np.uint32, step: bool, down: bool) -> np.uint32:  # pragma: no cover
+    """A float32's bits moved one ulp toward -inf (`down`) or +inf where `step`, as
+    ``nextafter``, in integer arithmetic alone: half the values step, at random, and a branch
+    would mispredict. Toward -inf a negative float's bits grow and a positive one's shrink;
+    +0 (or -0 upward) goes to the smallest subnormal of the other sign."""
+    s = np.uint64(step)
+    b = np.uint64(bits)
+    sign = b >> np.uint64(31)
+    if down:
+        moved = b + s * (sign * np.uint64(2) - np.uint64(1))
+        special = np.uint64(0x80000001)
+    else:
+        moved = b + s * (np.uint64(1) - sign * np.uint64(2))
+        special = np.uint64(1)
+    zero = s & np.uint64((b & np.uint64(0x7FFFFFFF)) == 0)
+    return np.uint32((moved + zero * (special - moved)) & np.uint64(0xFFFFFFFF))
+
+
+@jit
+def world_boxes(lo: np.ndarray, hi: np.ndarray, m: np.ndarray, out_lo: np.ndarray,
+                out_hi: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Arvo's |M| box transform per instance in float64, rounded outward to float32, with the
+    exact operation order of `cooker.compile.world_aabbs`'s numpy form: numpy's einsum sums a
+    3-term contraction in two accumulators (even and odd terms) onto a zeroed output,
+    ``((0 + a0 b0) + a2 b2) + a1 b1``, bit for bit (signed zeros included; the test pins
+    it). `out_lo`/`out_hi` are C-contiguous (N, 3) float32; a float32 that rounded inward
+    steps one ulp outward on its bits (`_stepped`)."""
+    lo_bits = out_lo.view(np.uint32)
+    hi_bits = out_hi.view(np.uint32)
+    n = lo.shape[0]
+    for i in range(n):
+        c0 = (np.float64(lo[i, 0]) + np.float64(hi[i, 0])) * 0.5
+        c1 = (np.float64(lo[i, 1]) + np.float64(hi[i, 1])) * 0.5
+        c2 = (np.float64(lo[i, 2]) + np.float64(hi[i, 2])) * 0.5
+        h0 = (np.float64(hi[i, 0]) - np.float64(lo[i, 0])) * 0.5
+        h1 = (np.float64(hi[i, 1]) - np.float64(lo[i, 1])) * 0.5
+        h2 = (np.float64(hi[i, 2]) - np.float64(lo[i, 2])) * 0.5
+        for r in range(3):
+            m0 = np.float64(m[i, r, 0])
+            m1 = np.float64(m[i, r, 1])
+            m2 = np.float64(m[i, r, 2])
+            wc = ((0.0 + m0 * c0) + m2 * c2) + m1 * c1
+            wc = wc + np.float64(m[i, r, 3])
+            we = ((0.0 + abs(m0) * h0) + abs(m2) * h2) + abs(m1) * h1
+            e_lo = wc - we
+            e_hi = wc + we
+            f_lo = np.float32(e_lo)
+            f_hi = np.float32(e_hi)
+            out_lo[i, r] = f_lo
+            out_hi[i, r] = f_hi
+            # Toward -inf: a negative float's bits grow, a positive one's shrink (+0 is the
+            # exception: it goes to the smallest negative subnormal); toward +inf mirrored.
+            lo_bits[i, r] = _stepped(lo_bits[i, r], np.float64(f_lo) > e_lo, True)
+            hi_bits[i, r] = _stepped(hi_bits[i, r], np.float64(f_hi) < e_hi, False)

@@ -1,0 +1,198 @@
+"""The compiled kernels (`cooker.kernels`) give byte for byte what the numpy code they replaced
+gives (`tests/support/kernel_reference.py`), on every input class: empty, one element, NaN,
+infinities, huge, signed zeros, degenerate, collapsed, duplicated, and hostile hashes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cooker import compile as compile_stage
+from cooker import group_rows as gr
+from cooker import kernels, order, weld
+from runtime import format as fmt
+from tests.support import kernel_reference as ref
+
+MODULES = (gr, weld, order, compile_stage)
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def path(request, monkeypatch) -> str:
+    """Run the code under test on the compiled kernels (threshold 1) or on numpy alone."""
+    threshold = 1 if request.param == "compiled" else 1 << 62
+    for module in MODULES:
+        monkeypatch.setattr(module, "COMPILED_MIN_ROWS", threshold)
+    return request.param
+
+
+def _vertices(rng: np.random.Generator, n: int, distinct: int) -> np.ndarray:
+    """Packed vertices drawn from `distinct` prototypes with hostile floats among them."""
+    proto = np.zeros(distinct, fmt.VERTEX_DTYPE)
+    raw = proto.view(np.uint8).reshape(distinct, -1)
+    raw[:] = rng.integers(0, 256, raw.shape, dtype=np.uint8)
+    pos = proto["position"]
+    special = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 3e38, -3e38, 1e-45], np.float32)
+    pick = rng.random(pos.shape) < 0.3
+    pos[pick] = special[rng.integers(0, len(special), pick.sum())]
+    return proto[rng.integers(0, distinct, n)]
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+CASES = settings(max_examples=25, deadline=None, derandomize=True,
+                 suppress_health_check=[HealthCheck.too_slow,
+                                        HealthCheck.function_scoped_fixture])
+
+
+# ------------------------------------------------------------------ group_rows, weld
+
+
+@CASES
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 3000), distinct=st.integers(1, 400))
+def test_group_rows_equals_the_sort_on_duplicated_rows(path: str, seed: int, n: int,
+                                                       distinct: int) -> None:
+    rng = np.random.default_rng(seed)
+    v = _vertices(rng, n, distinct)
+    small = v["uv0"].view(np.uint8)[:, :3]  # a 3-byte key: padded to one word
+    for cols in ((v,), (v["position"], v["uv0"]), (small,)):
+        got, want = gr.group_rows(*cols), ref.group_rows(*cols)
+        assert _same(got[0], want[0]) and _same(got[1], want[1])
+
+
+def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
+    """Every row hashing alike (a collision on every pair), or a probe budget of 0 (the guard
+    against hostile hashes piling onto one slot): the compiled path must notice and sort."""
+    for module in MODULES:
+        monkeypatch.setattr(module, "COMPILED_MIN_ROWS", 1)
+    v = _vertices(np.random.default_rng(3), 5000, 300)
+    want = ref.group_rows(v)
+    monkeypatch.setattr(kernels, "row_hashes", lambda words, out: out.fill(7))
+    got = gr.group_rows(v)
+    assert _same(got[0], want[0]) and _same(got[1], want[1])
+    monkeypatch.undo()
+    for module in MODULES:
+        monkeypatch.setattr(module, "COMPILED_MIN_ROWS", 1)
+    monkeypatch.setattr(gr, "PROBE_BUDGET_PER_ROW", 0)
+    got = gr.group_rows(v)
+    assert _same(got[0], want[0]) and _same(got[1], want[1])
+    # The kernel itself gives up past its budget rather than probing on.
+    words = gr._row_words((v,))
+    hashes = np.zeros(len(v), np.uint64)
+    hashes[:] = np.arange(len(v), dtype=np.uint64) << np.uint64(40)  # distinct, one slot run
+    first, ids = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
+    assert kernels.group_hashes(hashes, first, ids, 8 * len(v)) == -1
+    assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)))
+
+
+@CASES
+@given(seed=st.integers(0, 2**32 - 1), t=st.integers(0, 2000), distinct=st.integers(1, 300))
+def test_weld_equals_the_numpy_weld(path: str, seed: int, t: int, distinct: int) -> None:
+    """Collapsed triangles (two corners one vertex), unused vertices, one-vertex meshes."""
+    rng = np.random.default_rng(seed)
+    v = _vertices(rng, 3 * t + 5, distinct)
+    tri = rng.integers(0, len(v), (t, 3))
+    collapse = rng.random(t) < 0.1
+    tri[collapse, 1] = tri[collapse, 0]
+    got, want = weld.weld(v, tri), ref.weld(v, tri)
+    assert _same(got[0], want[0]) and _same(got[1], want[1]) and got[2] == want[2]
+    shuffled = want[1][rng.permutation(len(want[1]))]  # as the order stage hands it back
+    a, b = weld.compact_first_use(want[0], shuffled), ref.compact_first_use(want[0], shuffled)
+    assert _same(a[0], b[0]) and _same(a[1], b[1])
+
+
+def test_weld_of_a_mesh_whose_every_triangle_collapses(path: str) -> None:
+    v = _vertices(np.random.default_rng(1), 9, 1)  # one distinct vertex
+    tri = np.arange(9).reshape(3, 3)
+    got, want = weld.weld(v, tri), ref.weld(v, tri)
+    assert got[1].shape == (0, 3) and got[2] == 3
+    assert _same(got[0], want[0]) and _same(got[1], want[1])
+
+
+# ------------------------------------------------------------------ Morton order
+
+
+def _points(rng: np.random.Generator, n: int, flavour: str) -> np.ndarray:
+    p = rng.normal(size=(n, 3)) * 10 ** rng.uniform(-3, 3)
+    if flavour == "hostile":
+        special = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0, -0.0])
+        pick = rng.random(p.shape) < 0.05
+        p[pick] = special[rng.integers(0, len(special), pick.sum())]
+    elif flavour == "flat":
+        p[:, rng.integers(0, 3)] = 1.5  # an axis of zero extent
+    elif flavour == "ties":
+        p = np.round(p / np.abs(p).max() * 3)  # many equal codes: stability decides
+    elif flavour == "float32-range":
+        p = p.astype(np.float32).astype(np.float64) * 1e35
+    return p
+
+
+@CASES
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 3000),
+       flavour=st.sampled_from(["plain", "hostile", "flat", "ties", "float32-range"]))
+def test_morton_codes_and_order_equal_numpy(path: str, seed: int, n: int, flavour: str) -> None:
+    p = _points(np.random.default_rng(seed), n, flavour)
+    with np.errstate(all="ignore"):
+        assert _same(order.morton_codes(p), ref.morton_codes(p))
+        got, want = order.morton_order(p), ref.morton_order(p)
+    assert np.array_equal(got, want) and got.dtype == np.int64
+
+
+@CASES
+@given(seed=st.integers(0, 2**32 - 1), t=st.integers(0, 2000))
+def test_triangle_order_equals_numpy(path: str, seed: int, t: int) -> None:
+    rng = np.random.default_rng(seed)
+    v = _vertices(rng, max(t, 1), 50)
+    tri = rng.integers(0, len(v), (t, 3))
+    with np.errstate(all="ignore"):
+        assert np.array_equal(order.triangle_order(v["position"], tri),
+                              ref.triangle_order(v["position"], tri))
+
+
+def test_radix_order_is_the_stable_argsort_at_every_digit() -> None:
+    rng = np.random.default_rng(2)
+    for keys in (rng.integers(0, 1 << 30, 100_000), rng.integers(0, 4, 100_000) << 20,
+                 np.full(1000, (1 << 30) - 1), np.zeros(0, np.int64), np.array([5])):
+        k = keys.astype(np.uint32)
+        assert np.array_equal(kernels.stable_radix_order(k), np.argsort(k, kind="stable"))
+
+
+# ------------------------------------------------------------------ world boxes
+
+
+@CASES
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 2000))
+def test_world_aabbs_equal_numpy_bit_for_bit(path: str, seed: int, n: int) -> None:
+    """Signed zeros, boxes that round inward (every outward step), overflow past float32,
+    degenerate (point) boxes, zero and mirrored transforms, NaN and Inf entries."""
+    rng = np.random.default_rng(seed)
+    lo = (rng.normal(size=(n, 3)) * 10 ** rng.uniform(-40, 38, (n, 1))).astype(np.float32)
+    hi = lo + np.abs(rng.normal(size=(n, 3))).astype(np.float32) * (rng.random((n, 1)) < 0.8)
+    m = np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+    m[:, :3, :] = (rng.normal(size=(n, 3, 4)) * 10 ** rng.uniform(-3, 3, (n, 1, 1)))
+    zero = rng.random((n, 3, 4)) < 0.2
+    m[:, :3, :][zero] = np.where(rng.random(zero.sum()) < 0.5, 0.0, -0.0)
+    lo[rng.random((n, 3)) < 0.05] = -0.0
+    if n:
+        m[rng.integers(0, n), 0, 0] = np.nan
+        lo[rng.integers(0, n), 1] = np.inf
+        m[rng.integers(0, n), 2, 3] = 3e38
+    with np.errstate(all="ignore"):
+        got, want = compile_stage.world_aabbs(lo, hi, m), ref.world_aabbs(lo, hi, m)
+    assert _same(got[0], want[0]) and _same(got[1], want[1])
+
+
+def test_kernels_module_is_not_loaded_by_the_cli_or_small_inputs() -> None:
+    """Loading the compiler costs a fresh process about a second: neither the CLI's start-up
+    nor a small cook's arrays pay it."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, cooker.cli; from cooker import weld, order, compile;"
+            "v = np.zeros(30, [('a', '<f4', 4)]); v['a'] = np.arange(120).reshape(30, 4);"
+            "weld.weld(v, np.arange(30).reshape(10, 3)); order.morton_order(np.ones((9, 3)));"
+            "sys.exit(('numba' in sys.modules) + 2 * ('cooker.kernels' in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
