@@ -108,18 +108,6 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
         # every direction, so those run on the stored set, exact (quantized uvs stay ints).
         tangent_uv = space.tangent_uvs(tangent_uv)
         record["tangent_space"] = "texture_transform"
-    plan = material.uv
-    if plan.changes_uvs:  # KHR_texture_transform shared by every texture of a set: baked
-        uv0, uv1 = (uv if t is None or uv is None else t.apply(uv)
-                    for uv, t in zip((uv0, uv1), plan.bake, strict=True))
-        record["uv_baked"] = [k for k, t in enumerate(plan.bake) if t is not None]
-    space = plan.bake[uv_set] or plan.normal_transform
-    if space is not None and tangent_uv is not None and not space.keeps_tangents:
-        # The normal map's sampling space turns or mirrors the frame: MikkTSpace runs there
-        # (the linear part; an offset moves no derivative). Axis scales > 0 and offsets keep
-        # every direction, so those run on the stored set, exact (quantized uvs stay ints).
-        tangent_uv = space.tangent_uvs(tangent_uv)
-        record["tangent_space"] = "texture_transform"
     wants = {
         "auto": material.has_normal_texture and (tangents is None or flat),
         "always": True,

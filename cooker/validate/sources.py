@@ -27,7 +27,9 @@ from ..errors import Code, CookError
 from ..findings import Findings
 from ..gltf_io import SUPPORTED_EXTENSIONS, Document, load, resolve_inside
 from ..ingest import charge_plan
+from ..notices import bind_pose_skins
 from ..scene_graph import INSTANCING, Placements, traverse
+from ..texture_transform import TextureTransformStats, plan_material
 from .config import ValidateConfig
 from .geometry import check_accessors, check_groups, check_primitive, read_primitives
 
@@ -106,6 +108,10 @@ def _validate_document(doc: Document, out: Findings) -> None:
         out.add_error(exc)
     else:
         _check_placements(len(obj.get("meshes", [])), placements, out)
+        for skin in bind_pose_skins(doc, placements):
+            out.add("W_SKIN_BIND_POSE", f"/skins/{skin}", "a placed mesh is skinned: it is "
+                    "cooked in its bind pose (as stored), not animated")
+    _check_texture_transforms(doc, out)
     _check_accessor_use(obj, out)
     check_groups(doc, meshes, out)
 
@@ -116,6 +122,22 @@ def _check_extensions(obj: dict[str, Any], out: Findings) -> None:
         if ext not in SUPPORTED_EXTENSIONS and ext not in required:
             out.add("W_EXTENSION_IGNORED", f"/extensionsUsed/{i}",
                     f"{ext} is used but the cooker ignores it (geometry read without it)")
+
+
+def _check_texture_transforms(doc: Document, out: Findings) -> None:
+    """Materials whose KHR_texture_transforms the cook cannot bake into the stored UVs."""
+    stats = TextureTransformStats()
+    for i in range(len(doc.gltf.materials or [])):
+        try:
+            plan_material(doc, i, stats)
+        except CookError as exc:
+            out.add_error(exc)
+    for u in stats.unbaked:
+        name = f" {u['name']!r}" if u.get("name") else ""
+        out.add("W_TEXTURE_TRANSFORM_UNBAKED", f"/materials/{u['material']}",
+                f"material{name}: textures reading UV set {u['uv_sets']} carry different "
+                "KHR_texture_transforms; the UVs stay as stored, tangents follow the normal "
+                "texture's")
 
 
 def _check_references(obj: dict[str, Any], out: Findings) -> None:
@@ -164,7 +186,7 @@ def _check_placements(n_meshes: int, placements: Placements, out: Findings) -> N
     for m in range(n_meshes):
         if m not in placed:
             out.add("I_UNUSED_MESH", f"/meshes/{m}", "no node of the default scene "
-                    "places this mesh")
+                    "places this mesh: it is not cooked (cook --keep-unreferenced keeps it)")
     world = placements.world[:, :3, :3]
     det = np.linalg.det(world) if world.shape[0] else np.zeros(0)
     for m in np.unique(placements.mesh[det < 0]).tolist():
