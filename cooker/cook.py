@@ -22,7 +22,7 @@ import numpy as np
 
 from runtime import checks
 from runtime import format as fmt
-from runtime.container import build_scene_bytes, encode_metadata
+from runtime.container import SceneBuffer, encode_metadata
 from runtime.files import check_output, write_output
 
 from . import __version__
@@ -121,6 +121,9 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
          options: CookOptions | None = None) -> tuple[bytes, CookReport]:
     """Cook `input_path`; write atomically to `output_path` when given; return (bytes, report).
 
+    The bytes are the file's one buffer (a `bytearray`, built in place by `SceneBuffer`, never
+    copied into a `bytes`).
+
     Raises `CookError` on invalid input before anything is written, and for an output that
     cannot take the file (E_IO) or is one of the files the cook read (E_OUTPUT_IS_INPUT), the
     latter two checked right after loading, before the work.
@@ -155,15 +158,11 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         warnings.append(summary_line(notices, {u["material"]: u.get("name", "")
                                                for u in materials.transforms.unbaked}))
 
-
     with timer.stage("compile"), _coded_limits(doc):
         meshes = mesh_table(parts.mesh_rows, parts.vertices, parts.indices)
-        vertices = (np.concatenate(parts.vertices) if parts.vertices
-                    else np.zeros(0, fmt.VERTEX_DTYPE))
-        indices = (np.concatenate(parts.indices) if parts.indices
-                   else np.zeros(0, fmt.INDEX_DTYPE)).astype(fmt.INDEX_DTYPE)
+        out = _geometry_into_file(meshes, parts)
         sharing, share_stats = share_groups(
-            meshes, len(parts.mesh_base) - 1, vertices, indices,
+            meshes, len(parts.mesh_base) - 1, out.vertices, out.indices,
             fallback_tangents(parts.vertex_stats.records), options.share)
         tables, cstats = compile_scene(meshes, np.asarray(parts.mesh_base, dtype=np.int64),
                                        placements, materials.table,
@@ -197,15 +196,16 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
     }
     K = fmt.SectionKind
     section_tables = {
-        K.VERTICES: vertices, K.INDICES: indices, K.MESHES: meshes,
-        K.INSTANCES: tables.instances, K.GROUPS: tables.groups, K.GEOMETRIES: tables.geometries,
+        K.MESHES: meshes, K.INSTANCES: tables.instances, K.GROUPS: tables.groups,
+        K.GEOMETRIES: tables.geometries,
         K.TLAS_INSTANCES: tables.tlas_instances, K.MATERIALS: materials.table,
         K.METADATA: _bounded_metadata(doc, metadata),
     }
     flags = int(fmt.HeaderFlags.MORTON_ORDER) if options.order == "morton" else 0
     with timer.stage("write"):
-        data = build_scene_bytes(section_tables, flags=flags,
-                                 input_hash=input_hash(doc, options, deduplicated))
+        data = out.finish(section_tables, flags=flags,
+                          input_hash=input_hash(doc, options, deduplicated))
+        del out
         if output_path is not None:
             try:
                 write_output(output_path, data, protect=doc.inputs)
@@ -232,6 +232,23 @@ def _optional_records(doc: Document, referenced: list[int] | None, morph: MorphS
     if notices:
         out["notices"] = notices
     return out
+
+
+def _geometry_into_file(meshes: np.ndarray, parts: _CookedPrimitives) -> SceneBuffer:
+    """The file's bytes with every mesh's vertices and indices in place, each mesh dropped from
+    `parts` as it is copied: the geometry is never held twice (`SceneBuffer`)."""
+    out = SceneBuffer(int(meshes["vertex_count"].sum(dtype=np.int64)),
+                      int(meshes["index_count"].sum(dtype=np.int64)))
+    for k, row in enumerate(meshes):
+        v0, i0 = int(row["first_vertex"]), int(row["first_index"])
+        out.vertices[v0:v0 + int(row["vertex_count"])] = parts.vertices[k]
+        out.indices[i0:i0 + int(row["index_count"])] = parts.indices[k]
+        parts.vertices[k] = parts.indices[k] = _DROPPED
+    return out
+
+
+_DROPPED = np.zeros(0)
+"""What a copied mesh's place in `_CookedPrimitives` holds once its arrays are freed."""
 
 
 def _bounded_metadata(doc: Document, metadata: dict[str, Any]) -> np.ndarray:
@@ -310,22 +327,31 @@ class _CookedPrimitives:
 
 def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Materials,
                      options: CookOptions, timer: _Timer) -> _CookedPrimitives:
-    """vertices -> weld -> order for every triangle primitive, in glTF mesh/primitive order."""
+    """vertices -> weld -> order for every triangle primitive, in glTF mesh/primitive order.
+
+    Consumes `source_meshes`: each primitive leaves its list as it is cooked, so the decoded
+    arrays of a primitive no other one shares are freed before the next one is built.
+    """
     out = _CookedPrimitives()
     wstats = out.weld_stats
     for group, prims in enumerate(source_meshes):  # a glTF mesh, or a further morph pose
-        for src in prims:
+        prims.reverse()
+        while prims:
+            src = prims.pop()  # dropped once cooked: its decoded arrays go with it
             if not src.is_triangles:
                 continue
             mat = materials.index(src.material)
             with timer.stage("vertices"):
-                verts, tri = build_vertices(src, materials.infos[mat], options.vertex,
-                                            out.vertex_stats)
+                built = build_vertices(src, materials.infos[mat], options.vertex,
+                                       out.vertex_stats)
                 if group != src.mesh:
                     out.vertex_stats.records[-1]["group"] = group
             with timer.stage("weld"):
-                wstats.input_vertices += int(verts.shape[0])
-                verts, tri, dropped = weld(verts, tri)
+                wstats.input_vertices += built.input_vertices
+                verts, tri, dropped = (drop_collapsed(built.vertices, built.triangles)
+                                       if built.grouped else weld(built.vertices,
+                                                                  built.triangles))
+                del built
                 wstats.dropped_degenerate_triangles += dropped
                 wstats.output_vertices += int(verts.shape[0])
             with timer.stage("order"):
@@ -337,6 +363,17 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
             out.indices.append(tri.astype(np.uint32).reshape(-1))
         out.mesh_base.append(len(out.mesh_rows))
     return out
+
+
+def drop_collapsed(vertices: np.ndarray, triangles: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, int]:
+    """`cooker.weld.weld` of vertices that are already bitwise distinct: drop the triangles
+    with two corners on one vertex and renumber in first use, as the weld does after grouping."""
+    keep = ((triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2])
+            & (triangles[:, 0] != triangles[:, 2]))
+    dropped = int(triangles.shape[0] - np.count_nonzero(keep))
+    verts, tri = compact_first_use(vertices, triangles[keep])
+    return verts, tri, dropped
 
 
 __all__ = ["CookOptions", "CookReport", "cook", "input_hash"]

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -39,6 +39,8 @@ _MIN_PROJECTED = 1e-4
 """Shortest tangent component off the normal (of a unit tangent) that still has a direction: a
 float32 tangent is exact to ~6e-8 per component, so at 1e-4 its projection is good to ~1e-3 rad;
 below, the direction is rounding noise and the fallback is the honest answer."""
+_BLOCK = 1 << 16
+"""Rows per block of a float64 temporary: no float64 copy of a whole mesh is ever made."""
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,21 @@ class VertexStats:
         return out
 
 
+class PrimitiveVertices(NamedTuple):
+    """One primitive's packed vertices and its triangles into them, before the exact weld."""
+
+    vertices: np.ndarray  # (N,) VERTEX_DTYPE
+    triangles: np.ndarray  # (T, 3) int64 into `vertices`
+    input_vertices: int
+    """Vertices the weld starts from: the source's, or one per corner on the corner path."""
+    grouped: bool
+    """The vertices are already bitwise distinct, in first use by `triangles` of the corners
+    they stand for: `cooker.weld` has only collapsed triangles left to drop."""
+
+
 def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: VertexOptions,
-                   stats: VertexStats) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (N,) VERTEX_DTYPE, triangles (T, 3) int64 into them) for one primitive.
+                   stats: VertexStats) -> PrimitiveVertices:
+    """One primitive's complete vertices (see `PrimitiveVertices`).
 
     Why per primitive and complete: every vertex of the file has all five attributes, finite,
     so no consumer needs a per-attribute presence flag or a default of its own.
@@ -116,38 +130,10 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
     generate = wants and tangent_uv is not None and tri.shape[0] > 0
 
     if flat or generate:
-        # Unweld to corners: flat normals and MikkTSpace both work per corner.
-        corners = tri.reshape(-1)
-        positions = positions[corners]
-        uv0 = None if uv0 is None else uv0[corners]
-        uv1 = None if uv1 is None else uv1[corners]
-        tangent_uv = None if tangent_uv is None else tangent_uv[corners]
-        if flat:
-            normals, zero_area = flat_normals(src.positions, src.triangles)
-            stats.zero_normals_replaced += 3 * int(np.count_nonzero(zero_area))
-            tangents = None  # glTF: a provided TANGENT is ignored when normals are generated
-            stats.flat_normal_primitives += 1
-        else:
-            normals = normals[corners]
-            tangents = None if tangents is None else tangents[corners]
-        tri = np.arange(corners.shape[0], dtype=np.int64).reshape(-1, 3)
-    # MikkTSpace projects onto the normals as the file stores them (so did the baker of the
-    # normal map): it gets the decoded normals; the vertex stores the normalised ones.
-    decoded_normals = normals
+        return _corner_vertices(src, record, stats, options, generate=generate, uv=(uv0, uv1),
+                                tangent_uv=tangent_uv, uv_set=uv_set)
     normals = _unit_normals(normals, stats)
-
-    if generate:
-        # Imported when needed: the tangent methods load scipy.sparse (~0.4 s), which a cook
-        # that generates no tangent never pays for.
-        from .tangents import corner_tangents_with_stats
-
-        out_tangents, tstats = corner_tangents_with_stats(positions, decoded_normals, tangent_uv,
-                                                          method=options.tangent_method)
-        stats.generated_tangent_primitives += 1
-        stats.tangent_fallback_corners += int(tstats.fallback_corners)
-        record.update(tangents=options.tangent_method, uv_set=uv_set,
-                      fallback_corners=int(tstats.fallback_corners))
-    elif tangents is not None:
+    if tangents is not None:
         out_tangents, projected, fell_back = _source_tangents(tangents, normals)
         stats.source_tangent_primitives += 1
         stats.reorthogonalized_source_tangents += projected
@@ -160,21 +146,105 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
         stats.fallback_tangent_primitives += 1
         record["tangents"] = "fallback"
     stats.records.append(record)
+    vertices = _pack(positions.shape[0], positions, normals, uv0, out_tangents, uv1)
+    return PrimitiveVertices(vertices, tri, int(vertices.shape[0]), grouped=False)
 
-    n = positions.shape[0]
+
+def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: VertexStats,
+                     options: VertexOptions, *, generate: bool,
+                     uv: tuple[np.ndarray | None, np.ndarray | None],
+                     tangent_uv: np.ndarray | None, uv_set: int) -> PrimitiveVertices:
+    """The corner path (flat normals, generated tangents), grouped without unwelding.
+
+    Flat normals and MikkTSpace work per corner, and the file's vertices are the corners
+    merged where all 56 bytes agree. Built literally, that is a 56-byte record per corner
+    before the weld (168 MB for a 1M-triangle mesh, and the weld's sort copies it again).
+    Instead each corner is keyed by (the source vertex's id among bitwise-distinct source
+    vertices, the corner's own bytes: its tangent, and its normal where flat), which is equal
+    exactly where the 56-byte records would be; only the groups' first corners are packed.
+    `group_rows` numbers groups by first corner either way, so the result is the same bytes.
+    """
+    from .group_rows import group_rows
+
+    assert src.triangles is not None
+    corners = src.triangles.reshape(-1)
+    uv0, uv1 = uv
+    n_src = src.positions.shape[0]
+    flat = src.normals is None
+    if flat:
+        corner_normals, zero_area = flat_normals(src.positions, src.triangles)
+        stats.zero_normals_replaced += 3 * int(np.count_nonzero(zero_area))
+        stats.flat_normal_primitives += 1  # glTF: a provided TANGENT is ignored here
+        decoded = corner_normals
+        corner_normals = _unit_normals(corner_normals, stats)
+        source_normals = None
+    else:
+        uses = np.bincount(corners, minlength=n_src)
+        source_normals = _unit_normals(src.normals, stats, uses)
+        corner_normals = None
+        decoded = None
+
+    if generate:
+        # Imported when needed: the tangent methods load scipy.sparse (~0.4 s), which a cook
+        # that generates no tangent never pays for.
+        from .tangents import corner_tangents_with_stats
+
+        assert tangent_uv is not None
+        out_tangents, tstats = corner_tangents_with_stats(
+            src.positions[corners], src.normals[corners] if decoded is None else decoded,
+            tangent_uv[corners], method=options.tangent_method)
+        stats.generated_tangent_primitives += 1
+        stats.tangent_fallback_corners += int(tstats.fallback_corners)
+        record.update(tangents=options.tangent_method, uv_set=uv_set,
+                      fallback_corners=int(tstats.fallback_corners))
+    else:
+        assert corner_normals is not None
+        out_tangents = orthonormal_tangents(corner_normals)
+        stats.fallback_tangent_primitives += 1
+        record["tangents"] = "fallback"
+    stats.records.append(record)
+    del decoded
+
+    zeros = np.zeros((n_src, 2), np.float32)
+    shared = [src.positions, *([] if source_normals is None else [source_normals]),
+              zeros if uv0 is None else uv0, zeros if uv1 is None else uv1]
+    _, source_id = group_rows(*shared)
+    del zeros, shared
+    id_type = np.uint32 if n_src < 1 << 32 else np.int64
+    own = [out_tangents] if corner_normals is None else [corner_normals, out_tangents]
+    first, ids = group_rows(source_id.astype(id_type)[corners], *own)
+    del source_id
+    at = corners[first]
+    vertices = _pack(first.shape[0], src.positions[at],
+                     corner_normals[first] if source_normals is None else source_normals[at],
+                     None if uv0 is None else uv0[at], out_tangents[first],
+                     None if uv1 is None else uv1[at])
+    return PrimitiveVertices(vertices, ids.reshape(-1, 3), int(corners.shape[0]), grouped=True)
+
+
+def _pack(n: int, positions: np.ndarray, normals: np.ndarray, uv0: np.ndarray | None,
+          tangents: np.ndarray, uv1: np.ndarray | None) -> np.ndarray:
+    """(n,) VERTEX_DTYPE records; a missing uv set is (0, 0)."""
     vertices = np.zeros(n, dtype=fmt.VERTEX_DTYPE)
     vertices["position"] = positions
     vertices["normal"] = normals
     if uv0 is not None:
         vertices["uv0"] = uv0
-    vertices["tangent"] = out_tangents
+    vertices["tangent"] = tangents
     if uv1 is not None:
         vertices["uv1"] = uv1
-    return vertices, tri
+    return vertices
 
 
-def _unit_normals(normals: np.ndarray, stats: VertexStats) -> np.ndarray:
-    length = np.linalg.norm(normals.astype(np.float64), axis=1)
+def _unit_normals(normals: np.ndarray, stats: VertexStats,
+                  uses: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals (+Z for zero ones), counting each fixed row `uses[row]` times (once each
+    without `uses`): the counts are per stored corner, whether the rows are corners or the
+    source vertices the corners use. Lengths in float64, a block of rows at a time."""
+    length = np.empty(normals.shape[0], dtype=np.float64)
+    for lo in range(0, normals.shape[0], _BLOCK):
+        length[lo:lo + _BLOCK] = np.linalg.norm(normals[lo:lo + _BLOCK].astype(np.float64),
+                                                axis=1)
     off = np.abs(length - 1.0) > _UNIT_TOLERANCE
     if not np.any(off):
         return normals
@@ -183,8 +253,12 @@ def _unit_normals(normals: np.ndarray, stats: VertexStats) -> np.ndarray:
     fix = off & ~zero
     out[fix] = (normals[fix] / length[fix, None]).astype(np.float32)
     out[zero] = (0.0, 0.0, 1.0)
-    stats.normalized_normals += int(fix.sum())
-    stats.zero_normals_replaced += int(zero.sum())
+    if uses is None:
+        stats.normalized_normals += int(fix.sum())
+        stats.zero_normals_replaced += int(zero.sum())
+    else:
+        stats.normalized_normals += int(uses[fix].sum())
+        stats.zero_normals_replaced += int(uses[zero].sum())
     return out
 
 
