@@ -26,7 +26,7 @@ import numpy as np
 
 from runtime import format as fmt
 
-from .group_rows import COMPILED_MIN_ROWS, group_rows
+from .group_rows import group_rows, use_compiled
 from .order import morton_order
 from .scene_graph import Placements
 
@@ -171,10 +171,11 @@ def world_aabbs(local_min: np.ndarray, local_max: np.ndarray, transforms: np.nda
                 ) -> tuple[np.ndarray, np.ndarray]:
     """World boxes of local boxes under (N,4,4) transforms: 8 corners, float64, outward to f32.
 
-    From `COMPILED_MIN_ROWS` boxes one compiled loop (`cooker.kernels.world_boxes`) does the
-    same float64 operations in the same order, with no (N, 3, 3) temporaries: the same bytes.
+    For many boxes (`cooker.group_rows.use_compiled`) one compiled loop
+    (`cooker.kernels.world_boxes`) does the same float64 operations in the same order, with no
+    (N, 3, 3) temporaries: the same bytes.
     """
-    if local_min.shape[0] >= COMPILED_MIN_ROWS:
+    if use_compiled(local_min.shape[0]):
         from . import kernels
 
         out_lo = np.empty((local_min.shape[0], 3), np.float32)

@@ -15,7 +15,7 @@ Invariants:
 * Exact whatever the hash does: rows are sorted by a hash, rows that share a hash are compared
   in full, and the rows of any run of equal hashes that holds different rows (a collision) are
   grouped by an exact sort of their bytes instead.
-Two implementations, one result: from `COMPILED_MIN_ROWS` rows the compiled kernels of
+Two implementations, one result: for large inputs (`use_compiled`) the compiled kernels of
 `cooker.kernels` hash every row, group the hashes in one pass over a table sized by the groups,
 and prove every row equal to its group's first row (a hash collision or a hostile input that
 exhausts the probe budget falls back to the sort below, so the result never rests on the hash).
@@ -25,15 +25,26 @@ plus one sort of the hashes; its only Python loop runs over the row's 8-byte wor
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 _SEED = np.uint64(0xCBF29CE484222325)
 _MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)  # 2^64 / golden ratio: spreads every input bit
 _SHIFT = np.uint64(29)
 COMPILED_MIN_ROWS = 1 << 16
-"""From this many rows the compiled kernels run: below, numpy takes milliseconds, less than
-loading the compiler's cache costs a fresh process (about a second, measured by
-benchmarks/bench_kernels.py)."""
+"""From this many rows the compiled kernels run once the compiler is loaded (a cook that
+generates tangents loads it): below, numpy takes a few milliseconds."""
+COLD_MIN_ROWS = 1 << 23
+"""From this many rows the compiled kernels run even where the compiler is not loaded yet:
+loading it and its cache costs a fresh process 1-2 s (benchmarks/bench_kernels.py measures
+it), which the kernels win back only on inputs this large (numpy: ~130 ns a row, the kernels
+a fifth of that)."""
+
+
+def use_compiled(n: int) -> bool:
+    """Whether `n` elements go to `cooker.kernels` (the results are the same either way)."""
+    return n >= COMPILED_MIN_ROWS and (n >= COLD_MIN_ROWS or "numba" in sys.modules)
 PROBE_BUDGET_PER_ROW = 8
 """Table probes allowed per row before the compiled grouping gives up for the sort (a well
 spread hash averages under 1.5 at the table's load of at most 1/2)."""
@@ -51,7 +62,7 @@ def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     words = _row_words(columns)
-    if n >= COMPILED_MIN_ROWS:
+    if use_compiled(n):
         found = _group_compiled(words)
         if found is not None:
             return found

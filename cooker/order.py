@@ -7,15 +7,16 @@ makes neighbours in memory neighbours in space for every builder.
 
 Invariants: 10 bits per axis (30-bit codes) over the set's own bounding box; ties keep input order
 (stable sort), so the permutation depends only on the input; a flat or empty box is handled (an
-axis of zero extent maps to code 0). From `COMPILED_MIN_ROWS` elements the codes, centroids and
-a stable radix sort are compiled loops (`cooker.kernels`) giving the same permutation as numpy.
+axis of zero extent maps to code 0). For many elements (`cooker.group_rows.use_compiled`) the
+codes, centroids and a stable radix sort are compiled loops (`cooker.kernels`) giving the same
+permutation as numpy.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .group_rows import COMPILED_MIN_ROWS
+from .group_rows import use_compiled
 
 BITS = 10
 
@@ -45,7 +46,7 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if p.shape[0] == 0:
         return np.zeros(0, dtype=np.uint64)
-    if p.shape[0] >= COMPILED_MIN_ROWS:
+    if use_compiled(p.shape[0]):
         from . import kernels
 
         p = np.ascontiguousarray(p)
@@ -67,7 +68,7 @@ def morton_order(points: np.ndarray) -> np.ndarray:
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = p.shape[0]
-    if n >= COMPILED_MIN_ROWS:
+    if use_compiled(n):
         from . import kernels
 
         p = np.ascontiguousarray(p)
@@ -82,7 +83,7 @@ def triangle_order(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Permutation of triangles by the Morton code of their centroids."""
     if triangles.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
-    if triangles.shape[0] >= COMPILED_MIN_ROWS:
+    if use_compiled(triangles.shape[0]):
         from . import kernels
 
         return morton_order(kernels.centroids(np.asarray(positions),

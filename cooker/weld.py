@@ -7,15 +7,15 @@ Invariants:
   distinct vertices survive even when their area is zero: the weld has no tolerance to hide behind.
 * Triangle order and each triangle's corner order are kept. Output vertices are in first-use
   order of the surviving triangles, and vertices no triangle uses are not kept.
-* From `COMPILED_MIN_ROWS` corners the triangle pass is one compiled loop (`cooker.kernels`);
-  below, numpy. Both give the same arrays (tests/test_kernels.py).
+* For many corners (`cooker.group_rows.use_compiled`) the triangle pass is one compiled loop
+  (`cooker.kernels`); below, numpy. Both give the same arrays (tests/test_kernels.py).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .group_rows import COMPILED_MIN_ROWS, group_rows
+from .group_rows import group_rows, use_compiled
 
 
 def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -23,7 +23,7 @@ def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.nd
     if triangles.shape[0] == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64), 0
     first, inverse = group_rows(vertices)
-    if triangles.size >= COMPILED_MIN_ROWS:
+    if use_compiled(triangles.size):
         from . import kernels
 
         # One pass: corners through the groups, collapsed triangles dropped, first-use order.
@@ -48,7 +48,7 @@ def compact_first_use(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.n
     flat = triangles.reshape(-1)
     if flat.size == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64)
-    if flat.size >= COMPILED_MIN_ROWS:
+    if use_compiled(flat.size):
         from . import kernels
 
         ids = np.arange(vertices.shape[0], dtype=np.int64)

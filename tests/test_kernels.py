@@ -11,19 +11,18 @@ from hypothesis import strategies as st
 
 from cooker import compile as compile_stage
 from cooker import group_rows as gr
-from cooker import kernels, order, weld
+from cooker import kernels, order, weld  # kernels: numba is loaded for the compiled path
 from runtime import format as fmt
 from tests.support import kernel_reference as ref
-
-MODULES = (gr, weld, order, compile_stage)
 
 
 @pytest.fixture(params=["compiled", "numpy"])
 def path(request, monkeypatch) -> str:
-    """Run the code under test on the compiled kernels (threshold 1) or on numpy alone."""
+    """Run the code under test on the compiled kernels (threshold 1; `cooker.kernels` is
+    imported, so numba is loaded) or on numpy alone."""
     threshold = 1 if request.param == "compiled" else 1 << 62
-    for module in MODULES:
-        monkeypatch.setattr(module, "COMPILED_MIN_ROWS", threshold)
+    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", threshold)
+    monkeypatch.setattr(gr, "COLD_MIN_ROWS", 1 << 62)
     return request.param
 
 
@@ -66,16 +65,14 @@ def test_group_rows_equals_the_sort_on_duplicated_rows(path: str, seed: int, n: 
 def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     """Every row hashing alike (a collision on every pair), or a probe budget of 0 (the guard
     against hostile hashes piling onto one slot): the compiled path must notice and sort."""
-    for module in MODULES:
-        monkeypatch.setattr(module, "COMPILED_MIN_ROWS", 1)
+    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     v = _vertices(np.random.default_rng(3), 5000, 300)
     want = ref.group_rows(v)
     monkeypatch.setattr(kernels, "row_hashes", lambda words, out: out.fill(7))
     got = gr.group_rows(v)
     assert _same(got[0], want[0]) and _same(got[1], want[1])
     monkeypatch.undo()
-    for module in MODULES:
-        monkeypatch.setattr(module, "COMPILED_MIN_ROWS", 1)
+    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     monkeypatch.setattr(gr, "PROBE_BUDGET_PER_ROW", 0)
     got = gr.group_rows(v)
     assert _same(got[0], want[0]) and _same(got[1], want[1])
@@ -185,14 +182,16 @@ def test_world_aabbs_equal_numpy_bit_for_bit(path: str, seed: int, n: int) -> No
     assert _same(got[0], want[0]) and _same(got[1], want[1])
 
 
-def test_kernels_module_is_not_loaded_by_the_cli_or_small_inputs() -> None:
-    """Loading the compiler costs a fresh process about a second: neither the CLI's start-up
-    nor a small cook's arrays pay it."""
+def test_the_compiler_is_loaded_neither_by_the_cli_nor_for_inputs_it_would_not_repay() -> None:
+    """Loading numba and its cache costs a fresh process 1-2 s: neither the CLI's start-up nor
+    a cook's arrays below COLD_MIN_ROWS load it (with numba loaded, they use it)."""
     import subprocess
     import sys
 
     code = ("import sys, numpy as np, cooker.cli; from cooker import weld, order, compile;"
-            "v = np.zeros(30, [('a', '<f4', 4)]); v['a'] = np.arange(120).reshape(30, 4);"
-            "weld.weld(v, np.arange(30).reshape(10, 3)); order.morton_order(np.ones((9, 3)));"
+            "v = np.zeros(90000, [('a', '<f4', 4)]); v['a'][:, 0] = np.arange(90000) % 999;"
+            "weld.weld(v, np.arange(90000).reshape(-1, 3));"
+            "order.morton_order(np.random.rand(70000, 3));"
             "sys.exit(('numba' in sys.modules) + 2 * ('cooker.kernels' in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+    assert gr.use_compiled(gr.COLD_MIN_ROWS) and not gr.use_compiled(gr.COMPILED_MIN_ROWS - 1)
