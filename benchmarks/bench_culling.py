@@ -2,6 +2,10 @@
 on the file's strided 96-byte records vs contiguous (N, 3) arrays, the memory-bandwidth bound for
 24 bytes per instance, and time vs false-positive rate (against exact) per method.
 
+The peer, timed in the same run on the same arrays: a textbook numpy p-vertex loop (6 planes,
+``np.where`` per plane to pick the p-vertex, a matrix-vector product and a compare each). The
+ratio ours / textbook is stated for the records and for contiguous arrays; the goal is <= 0.1.
+
 Single core: OpenBLAS (which runs the p-vertex and sphere matrix products) is pinned to one
 thread for the measurement when its control symbol can be found, and the thread count used is
 recorded in the JSON.
@@ -36,11 +40,14 @@ def _openblas() -> ctypes.CDLL | None:
 
 
 def _best(fn: Callable[..., object], args: tuple, repeat: int) -> float:
+    """Best CPU seconds of this process: every timed call runs on one thread (BLAS pinned,
+    numba single-threaded), and on a shared machine wall time would count the other
+    processes' turns on the core."""
     best = np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn(*args)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
 
 
@@ -61,6 +68,17 @@ def _view_proj() -> np.ndarray:
     p[2, 2], p[2, 3] = n / (f - n), n * f / (f - n)
     view = np.array([[0, -1, 0, 0], [0, 0, 1, 0], [-1, 0, 0, 0], [0, 0, 0, 1.0]])  # eye at 0
     return p @ view
+
+
+def textbook_cull(planes: np.ndarray, aabb_min: np.ndarray, aabb_max: np.ndarray) -> np.ndarray:
+    """The p-vertex test as a numpy tutorial writes it: per plane, the corner farthest along
+    the normal by ``np.where``, its distance, and the boxes still inside every plane."""
+    visible = np.ones(aabb_min.shape[0], dtype=bool)
+    for plane in planes:
+        normal, d = plane[:3], plane[3]
+        p_vertex = np.where(normal > 0, aabb_max, aabb_min)
+        visible &= p_vertex @ normal + d >= 0
+    return np.flatnonzero(visible).astype(np.uint32)
 
 
 def _bandwidth(nbytes: int, repeat: int) -> float:
@@ -99,6 +117,12 @@ def _run(out_dir: Path, quick: bool, pinned: bool, threads_before: int | None) -
         row["pvertex_strided_s"] = _best(culling.cull, (planes, mn_s, mx_s), r)
         row["pvertex_contiguous_s"] = _best(culling.cull, (planes, mn_c, mx_c), r)
         row["sphere_s"] = _best(culling.cull_spheres, (planes, centres, radii), r)
+        tr = max(1, r // 2)
+        row["textbook_strided_s"] = _best(textbook_cull, (planes, mn_s, mx_s), tr)
+        row["textbook_contiguous_s"] = _best(textbook_cull, (planes, mn_c, mx_c), tr)
+        row["ratio_strided"] = row["pvertex_strided_s"] / row["textbook_strided_s"]
+        row["ratio_contiguous"] = row["pvertex_contiguous_s"] / row["textbook_contiguous_s"]
+        tb = textbook_cull(planes, mn_c, mx_c)
         pv = culling.cull(planes, mn_s, mx_s)
         sp = culling.cull_spheres(planes, centres, radii)
         if n <= exact_max:
@@ -113,11 +137,15 @@ def _run(out_dir: Path, quick: bool, pinned: bool, threads_before: int | None) -
         else:
             row["exact_s"] = None
         row["visible_pvertex"], row["visible_sphere"] = len(pv), len(sp)
+        row["visible_textbook"] = len(tb)
         rows.append(row)
         print(f"  n={n:>9,}: p-vertex strided {row['pvertex_strided_s'] * 1e3:8.2f} ms, "
               f"contiguous {row['pvertex_contiguous_s'] * 1e3:8.2f} ms, sphere "
               f"{row['sphere_s'] * 1e3:8.2f} ms, exact "
-              + (f"{row['exact_s'] * 1e3:9.1f} ms" if row["exact_s"] else "-"), flush=True)
+              + (f"{row['exact_s'] * 1e3:9.1f} ms" if row["exact_s"] else "-")
+              + f"; textbook {row['textbook_contiguous_s'] * 1e3:8.2f} ms (ratio strided "
+              f"{row['ratio_strided']:.3f}, contiguous {row['ratio_contiguous']:.3f})",
+              flush=True)
 
     big = 1 << 30 if not quick else 1 << 28
     bw_dram = _bandwidth(big, 3)
@@ -135,7 +163,9 @@ def _run(out_dir: Path, quick: bool, pinned: bool, threads_before: int | None) -
                                              / bound["pvertex_contiguous_ms_per_1M"])
     bound["strided_fraction_of_bound"] = (bound["strided_96B_bound_ms_per_1M"]
                                           / bound["pvertex_strided_ms_per_1M"])
-    result = {"sizes": sizes, "rows": rows, "bandwidth": bound,
+    result = {"sizes": sizes, "rows": rows, "bandwidth": bound, "goal_ratio_to_textbook": 0.1,
+              "ratio_to_textbook_1M": {"strided": one_m["ratio_strided"],
+                                       "contiguous": one_m["ratio_contiguous"]},
               "openblas_pinned_to_one_thread": pinned, "openblas_threads_default": threads_before,
               "goal_1M_pvertex_ms": 10.0}
     (out_dir / "culling.json").write_text(json.dumps(result, indent=2))
@@ -146,7 +176,10 @@ def _run(out_dir: Path, quick: bool, pinned: bool, threads_before: int | None) -
             "exact_ms_1M": (one_m["exact_s"] or float("nan")) * 1e3,
             "fp_rate_pvertex": one_m.get("fp_rate_pvertex"),
             "fp_rate_sphere": one_m.get("fp_rate_sphere"),
-            "contiguous_fraction_of_bandwidth_bound": bound["contiguous_fraction_of_bound"]}
+            "contiguous_fraction_of_bandwidth_bound": bound["contiguous_fraction_of_bound"],
+            "textbook_ms_1M": one_m["textbook_contiguous_s"] * 1e3,
+            "ratio_to_textbook_strided_1M": one_m["ratio_strided"],
+            "ratio_to_textbook_contiguous_1M": one_m["ratio_contiguous"]}
 
 
 def _chart(path: Path, rows: list[dict], bound: dict) -> None:
@@ -159,7 +192,9 @@ def _chart(path: Path, rows: list[dict], bound: dict) -> None:
     n = np.array([r["n"] for r in rows], float)
     for key, label in (("pvertex_strided_s", "p-vertex, 96 B records"),
                        ("pvertex_contiguous_s", "p-vertex, contiguous"),
-                       ("sphere_s", "sphere (precomputed)"), ("exact_s", "exact SAT")):
+                       ("sphere_s", "sphere (precomputed)"), ("exact_s", "exact SAT"),
+                       ("textbook_contiguous_s", "textbook numpy loop, contiguous"),
+                       ("textbook_strided_s", "textbook numpy loop, 96 B records")):
         t = np.array([np.nan if r[key] is None else r[key] for r in rows], float)
         a.loglog(n, n / t, "o-", label=label)
     a.set_xlabel("instances")
