@@ -186,6 +186,8 @@ def decode(blob: bytes, faces: int, max_result_bytes: int, isolate: bool = True
     seconds = DECODE_SECONDS_BASE + DECODE_SECONDS_PER_FACE * faces
     if not isolate or not hasattr(os, "fork") or _address_space() == 0:
         return _decode_here(blob)
+    import DracoPy  # noqa: F401 - imported once here, inherited by every child
+
     work = DECODER_BASE_BYTES + DECODER_FACE_BYTES * faces + 3 * max_result_bytes
     read_fd, write_fd = os.pipe()
     pid = os.fork()
