@@ -24,7 +24,12 @@ its tolerance). The angle of a matched corner is the in-plane one: both tangents
 the plane of the original's world normal (`tests.support.metrics`); a sign mismatch is a
 corner whose world bitangent sign (w times the sign of the instance matrix's determinant)
 differs. Reported per row: p50, p99 and max angle over matched corners, sign mismatches, the
-matched fraction of the variant's corners.
+matched fraction of the variant's corners. Corners of triangles with no UV area in the
+original (collinear UVs: MikkTSpace has nothing to follow, both cooks hold the fallback frame,
+which depends on each file's local axes) are counted apart with their own max, not in the
+angle statistics. Unmatched corners are mostly UV sets a tool dropped: gltfpack removes the
+texture coordinates of untextured materials, so those corners have no UV to match, and their
+tangents are the fallback.
 
 Writes compression_accuracy.json, compression_accuracy_bits.png (p50/p99/max against bits,
 log-scale y, one line per model) and compression_accuracy_variants.png.
@@ -60,6 +65,9 @@ QUICK_MODELS = ("Avocado", "DamagedHelmet")
 NORMAL_TOLERANCE = 0.25
 """Per component, on unit normals: wide enough for 8-bit normals (a step is 1/127), narrow
 enough that the two faces of a hard edge (normals tens of degrees apart) are never matched."""
+UV_DEGENERATE = 1e-10
+"""A triangle's UV area at most this times the squared UV range counts as none (exactly
+collinear UVs stored as floats land a few ulps off zero)."""
 PLOT_FLOOR_DEG = 1e-4
 """Angles below this are drawn at it (a log axis has no zero)."""
 
@@ -139,22 +147,43 @@ def match_corners(got: Corners, ref: Corners, position_tol: float, uv_tol: float
     return np.where(np.isfinite(dist), index, -1).astype(np.int64)
 
 
+def uv_degenerate(c: Corners) -> np.ndarray:
+    """Corners whose triangle has no UV area (collinear or coincident UVs, relative to the
+    UV range): MikkTSpace has no UV gradient there, so the tangent is the cooker's fallback,
+    an arbitrary frame that no UV data defines, on either side of a comparison."""
+    if len(c) == 0:
+        return np.zeros(0, bool)
+    uv = c.uv.reshape(-1, 3, 2)
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    extent = float(np.max(c.uv.max(axis=0) - c.uv.min(axis=0)))
+    return np.repeat(area <= UV_DEGENERATE * max(extent, 1e-300) ** 2, 3)
+
+
 def tangent_statistics(got: Corners, ref: Corners, match: np.ndarray) -> dict[str, Any]:
     """In-plane angle (degrees) and sign agreement of the matched corners: both tangents onto
-    the plane of the reference's normal; corners whose projected tangent vanishes on either
-    side have no direction to compare and are counted apart."""
+    the plane of the reference's normal. Corners whose projected tangent vanishes on either
+    side have no direction to compare (`undefined`); corners whose original triangle has no UV
+    area compare two fallback frames (`uv_degenerate`, their own max beside): both are left
+    out of p50/p99/max and the sign count, which measure what compression does to tangents
+    that the UVs define."""
     ok = match >= 0
     r = match[ok]
     a = onto_plane(got.tangent[ok], ref.normal[r])
     b = onto_plane(ref.tangent[r], ref.normal[r])
     defined = (np.linalg.norm(a, axis=1) > 1e-12) & (np.linalg.norm(b, axis=1) > 1e-12)
-    angles = angle_deg(a[defined], b[defined])
-    mismatched = int(np.count_nonzero(got.sign[ok] != ref.sign[r]))
+    flat = uv_degenerate(ref)[r]
+    angles = angle_deg(a[defined & ~flat], b[defined & ~flat])
+    flat_angles = angle_deg(a[defined & flat], b[defined & flat])
+    mismatched = int(np.count_nonzero((got.sign[ok] != ref.sign[r]) & ~flat))
     out: dict[str, Any] = {
         "corners": len(got), "reference_corners": len(ref), "matched": int(ok.sum()),
         "matched_fraction": float(ok.mean()) if len(got) else 0.0,
-        "undefined": int((~defined).sum()), "sign_mismatches": mismatched,
-        "sign_mismatch_fraction": mismatched / int(ok.sum()) if ok.any() else 0.0}
+        "compared": int(angles.size), "undefined": int((~defined).sum()),
+        "uv_degenerate": int(flat.sum()),
+        "uv_degenerate_max_deg": float(flat_angles.max()) if flat_angles.size else None,
+        "sign_mismatches": mismatched,
+        "sign_mismatch_fraction": mismatched / angles.size if angles.size else 0.0}
     if angles.size:
         out |= {"p50_deg": float(np.percentile(angles, 50)),
                 "p99_deg": float(np.percentile(angles, 99)), "max_deg": float(angles.max())}

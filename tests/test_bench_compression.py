@@ -17,6 +17,7 @@ from benchmarks.bench_compression_accuracy import (
     scene_corners,
     tangent_statistics,
     tolerances,
+    uv_degenerate,
 )
 from runtime import format as fmt
 
@@ -153,3 +154,25 @@ def test_world_frame_of_an_instance_keeps_its_bitangent(diagonal: Any) -> None:
     if len(set(map(abs, diagonal))) == 1:
         assert np.allclose(cos, 1.0)
     assert (cos > 0).all()
+
+
+def test_triangles_without_uv_area_are_counted_apart_from_the_angles() -> None:
+    """A triangle with collinear UVs has only a fallback tangent: a 90 degree disagreement
+    there is counted as uv_degenerate with its own max, not in p50/p99/max or the signs."""
+    ref = _surface(4)
+    got, source, angle, _ = _compressed_twin(ref)
+    flat_tri = int(source[0]) // 3
+    uv = ref.uv.copy()
+    uv[flat_tri * 3:flat_tri * 3 + 3] = [[0.1, 0.5], [0.2, 0.5], [0.3, 0.5]]
+    ref = Corners(ref.position, uv, ref.normal, ref.tangent, ref.sign)
+    got_uv = got.uv.copy()
+    got_uv[:3] = uv[source[:3]]
+    turned = got.tangent.copy()
+    turned[:3] = _rotate_about(ref.tangent[source[:3]], got.normal[:3], np.full(3, 90.0))
+    got = Corners(got.position, got_uv, got.normal, turned, -ref.sign[source])
+    assert uv_degenerate(ref).sum() == 3
+    stats = compare(got, ref, BITS, BITS)
+    assert stats["uv_degenerate"] == 3 and stats["compared"] == len(got) - 3
+    assert stats["uv_degenerate_max_deg"] == pytest.approx(90.0)
+    assert stats["max_deg"] == pytest.approx(angle[3:].max(), abs=1e-6)
+    assert stats["sign_mismatches"] == len(got) - 3
