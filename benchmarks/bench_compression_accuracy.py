@@ -349,8 +349,9 @@ def _chart_bits(rows: list[dict[str, Any]], bits: list[int], path: Path) -> None
         for k, model in enumerate(models):
             mine = {r["bits"]: r for r in rows if r["model"] == model}
             color = plt.cm.tab10(k % 10)
+            blank = all(r.get(key) is None for r in mine.values())
             ax.plot(bits, [_plotted(mine.get(b, {}).get(key)) for b in bits], "o-",
-                    color=color, label=model)
+                    color=color, label=model + (" (no UV area: not compared)" if blank else ""))
             ax.plot([anchor], [_plotted(mine.get(None, {}).get(key))], "s", color=color)
         ax.set_yscale("log")
         ax.set_xticks([*bits, anchor], [*map(str, bits), "-noq"])
@@ -358,10 +359,11 @@ def _chart_bits(rows: list[dict[str, Any]], bits: list[int], path: Path) -> None
         ax.set_title(f"{label} tangent angle to the original's cook")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel(f"degrees, in-plane (log; < {PLOT_FLOOR_DEG:g} drawn at it)")
-    axes[-1].legend(fontsize=7, ncol=2)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=8)
     if not rows:
         fig.suptitle("no gltfpack rows (npm could not install gltfpack)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -387,8 +389,9 @@ def _chart_variants(rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_title(f"{label} tangent angle, compressed corpus")
         ax.grid(True, axis="y", which="both", alpha=0.3)
     axes[0].set_ylabel(f"degrees, in-plane (log; < {PLOT_FLOOR_DEG:g} drawn at it)")
-    axes[-1].legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=6, fontsize=8)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
