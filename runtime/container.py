@@ -58,7 +58,13 @@ def encode_metadata(metadata: Mapping[str, Any]) -> np.ndarray:
     """Canonical JSON (sorted keys, no whitespace variation) so equal inputs give equal bytes."""
     text = json.dumps(metadata, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
                       allow_nan=False)
-    return np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
+    try:
+        data = text.encode("utf-8")
+    except UnicodeEncodeError:
+        # A lone UTF-16 surrogate (a glTF name or extension string can hold one) has no UTF-8
+        # form: it is stored as U+FFFD, the replacement the readers of names already show.
+        data = text.encode("utf-16", "surrogatepass").decode("utf-16", "replace").encode("utf-8")
+    return np.frombuffer(data, dtype=np.uint8)
 
 
 def build_scene_bytes(tables: Mapping[fmt.SectionKind, np.ndarray], *, flags: int,

@@ -450,8 +450,10 @@ def test_c_reader_refuses_random_corruptions_with_the_runtime_code(
             paths.append(_write(tmp_path, f"{base_name}-{case}", out))
     codes = [python_line(p).split()[0] for p in paths]
     seen = collections.Counter(codes)
-    assert all(seen[c] >= 5 for c in ("OK", "E_HSCENE_CHECKSUM", "E_HSCENE_STRUCTURE",
-                                       "E_HSCENE_RANGE", "E_HSCENE_METADATA")), seen
+    expected = ["OK", "E_HSCENE_CHECKSUM", "E_HSCENE_STRUCTURE", "E_HSCENE_RANGE"]
+    if "box" in bases:  # the cooker's metadata is long enough for flips to land in it often
+        expected.append("E_HSCENE_METADATA")
+    assert all(seen[c] >= 5 for c in expected), seen
     compare(dump, paths)
 
 

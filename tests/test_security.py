@@ -299,7 +299,7 @@ def test_sigkill_at_random_moments_leaves_a_whole_output(tmp_path: Path) -> None
     a = write_quad(tmp_path / "a", n=2)
     b = write_quad(tmp_path / "b", n=40)
     out = tmp_path / "out" / "scene.hscene"
-    whole = {cook(a, None)[0], cook(b, None)[0]}
+    whole = {bytes(cook(a, None)[0]), bytes(cook(b, None)[0])}
     bad = _kill_trials(_cook_forever, ([str(a), str(b)], str(out)), out, whole, 20, rng, 0.15)
     assert bad == 0
     with runtime.open(out):
