@@ -1,10 +1,11 @@
 """The cooker's whole-array kernels against a memory-bandwidth bound measured in the same run.
 
 For each kernel (weld, row grouping, triangle and instance Morton order, world AABBs, TLAS
-dedup) on 1M-element inputs: the compiled kernel's time, the numpy code it replaced (tests/
-support/kernel_reference.py, timed in the same run), and the bound: one pass that reads the
-kernel's input bytes and writes its output bytes (``np.copyto`` of the output size plus a
-read-only reduction over the rest of the input), best of several. The chart is time / bound.
+dedup) on 1M-element inputs: the compiled kernel's time, the cooker's numpy path it takes below
+the thresholds (forced by tests/support/kernel_reference.py, timed in the same run), and the
+bound: one pass that reads the kernel's input bytes and writes its output bytes (``np.copyto``
+of the output size plus a read-only reduction over the rest of the input), best of several.
+The chart is time / bound.
 Also the compiler's cost: a fresh process's first call with an empty cache (compiles) and with
 the cache that run wrote.
 

@@ -1,6 +1,6 @@
-"""The compiled kernels (`cooker.kernels`) give byte for byte what the numpy code they replaced
-gives (`tests/support/kernel_reference.py`), on every input class: empty, one element, NaN,
-infinities, huge, signed zeros, degenerate, collapsed, duplicated, and hostile hashes."""
+"""The compiled kernels (`cooker.kernels`) give byte for byte what the cooker's own numpy path
+gives (forced by `tests/support/kernel_reference.py`), on every input class: empty, one element,
+NaN, infinities, huge, signed zeros, degenerate, collapsed, duplicated, and hostile hashes."""
 
 from __future__ import annotations
 
@@ -16,14 +16,13 @@ from runtime import format as fmt
 from tests.support import kernel_reference as ref
 
 
-@pytest.fixture(params=["compiled", "numpy"])
-def path(request, monkeypatch) -> str:
-    """Run the code under test on the compiled kernels (threshold 1; `cooker.kernels` is
-    imported, so numba is loaded) or on numpy alone."""
-    threshold = 1 if request.param == "compiled" else 1 << 62
-    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", threshold)
+@pytest.fixture
+def path(monkeypatch) -> str:
+    """Run the code under test on the compiled kernels at every size (threshold 1;
+    `cooker.kernels` is imported, so numba is loaded); `ref` runs the same stage on numpy."""
+    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     monkeypatch.setattr(gr, "COLD_MIN_ROWS", 1 << 62)
-    return request.param
+    return "compiled"
 
 
 def _vertices(rng: np.random.Generator, n: int, distinct: int) -> np.ndarray:
@@ -120,7 +119,7 @@ def _points(rng: np.random.Generator, n: int, flavour: str) -> np.ndarray:
         p[pick] = special[rng.integers(0, len(special), pick.sum())]
     elif flavour == "flat":
         p[:, rng.integers(0, 3)] = 1.5  # an axis of zero extent
-    elif flavour == "ties":
+    elif flavour == "ties" and n:
         p = np.round(p / np.abs(p).max() * 3)  # many equal codes: stability decides
     elif flavour == "float32-range":
         p = p.astype(np.float32).astype(np.float64) * 1e35
