@@ -19,12 +19,11 @@ import runtime
 from cooker.cook import CookOptions, cook
 from cooker.dedup import DEFAULT_TOLERANCE, ShareOptions
 from cooker.level import LevelOptions, compile_level
+from tests.support.devices import validated_lavapipe
 from tests.support.levels import bake, blob, similarity, write_asset, write_level
 from tests.support.traces import camera_rays, mismatches, scene_diagonal, trace
 
 pytest.importorskip("vulkan")
-
-from runtime.device import Device, DeviceError  # noqa: E402
 
 pytestmark = pytest.mark.vulkan
 GRAZING = 1e-3
@@ -33,13 +32,7 @@ GRAZING = 1e-3
 
 @pytest.fixture(scope="module")
 def device() -> Any:
-    try:
-        dev = Device(prefer="lavapipe", validation=True)
-    except DeviceError as exc:
-        pytest.skip(f"no Vulkan ray tracing device: {exc}")
-    yield dev
-    dev.close()
-    assert dev.messages == [], dev.messages
+    yield from validated_lavapipe()
 
 
 def _compare(device: Any, a: Path, b: Path) -> dict[str, float]:

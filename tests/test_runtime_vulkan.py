@@ -24,6 +24,8 @@ from runtime import format as fmt
 from runtime import synthetic as syn
 from runtime.checks import SceneCode
 from tests.support import gltf_reference
+from tests.support.devices import validated_lavapipe
+from tests.support.traces import camera_rays
 
 vk_binding = pytest.importorskip("vulkan")
 
@@ -35,13 +37,7 @@ pytestmark = pytest.mark.vulkan
 
 @pytest.fixture(scope="module")
 def device() -> Any:
-    try:
-        dev = Device(prefer="lavapipe", validation=True)
-    except DeviceError as exc:
-        pytest.skip(f"no Vulkan ray tracing device: {exc}")
-    yield dev
-    dev.close()
-    assert dev.messages == [], dev.messages
+    yield from validated_lavapipe()
 
 
 @pytest.fixture(autouse=True)
@@ -130,36 +126,6 @@ def check_hits_name_containing_triangles(scene: Any, o: np.ndarray, d: np.ndarra
     assert np.all((u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)), "barycentrics out of range"
     n = np.linalg.norm(rr["normal"], axis=1)
     assert np.all(np.abs(n - 1) < 1e-3), "shading normal is not unit length"
-
-
-def camera_rays(lo: np.ndarray, hi: np.ndarray, views: int = 6, res: int = 40
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Pinhole cameras on a sphere around the bounds (Fibonacci directions, off the axes so
-    rays do not run along axis-aligned edges), each a res x res grid covering the bounds."""
-    center = (lo + hi) / 2
-    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
-    k = np.arange(views) + 0.5
-    phi = np.arccos(1 - 2 * k / views) + 0.1
-    theta = np.pi * (1 + 5**0.5) * k + 0.3
-    eyes_dir = np.stack([np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta),
-                         np.cos(phi)], 1)
-    origins, dirs = [], []
-    # Pixel centres off the grid's symmetry: a ray through the exact centre of the bounds
-    # often runs along an edge, where two watertight casters may legitimately disagree.
-    s = (np.arange(res) + 0.5 + 0.1234) / res * 2 - 1
-    sx, sy = np.meshgrid(s * 1.1, s * 1.1)
-    for e in eyes_dir:
-        eye = center + e * radius * 3
-        fwd = -e
-        up = np.array([0.0, 0.0, 1.0]) if abs(fwd[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        right = np.cross(fwd, up)
-        right /= np.linalg.norm(right)
-        up = np.cross(right, fwd)
-        dd = fwd + (sx.reshape(-1, 1) * right + sy.reshape(-1, 1) * up) / 3 * 1.05
-        dd /= np.linalg.norm(dd, axis=1, keepdims=True)
-        origins.append(np.broadcast_to(eye, dd.shape))
-        dirs.append(dd)
-    return (np.concatenate(origins).astype(np.float32), np.concatenate(dirs).astype(np.float32))
 
 
 # --- device, validation -------------------------------------------------------------------
