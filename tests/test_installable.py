@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 
 from runtime import spirv
+from tests.support.devices import lavapipe_or_skip
 from tests.support.gltf import write_quad
 from tests.support.paths import REPO_ROOT
 
@@ -183,13 +184,7 @@ def _run(venv: Path, tmp: Path, *args: str, **env: str) -> subprocess.CompletedP
 
 @pytest.fixture(scope="module")
 def lavapipe() -> None:
-    pytest.importorskip("vulkan")
-    from runtime.device import Device, DeviceError
-
-    try:
-        Device(prefer="lavapipe").close()
-    except DeviceError as exc:
-        pytest.skip(f"no Vulkan ray tracing device: {exc}")
+    lavapipe_or_skip()
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,7 @@ from runtime.render import (
     id_colours,
     render,
 )
+from tests.support.devices import lavapipe_or_skip
 from tests.support.pictures import decode_png, sphere, translation, write_placed
 
 
@@ -99,13 +100,7 @@ def test_a_view_is_checked_when_it_is_made_not_only_by_the_cli() -> None:
 
 @pytest.fixture(scope="module")
 def lavapipe() -> None:
-    pytest.importorskip("vulkan")
-    from runtime.device import Device, DeviceError
-
-    try:
-        Device(prefer="lavapipe").close()
-    except DeviceError as exc:
-        pytest.skip(f"no Vulkan ray tracing device: {exc}")
+    lavapipe_or_skip()
 
 
 def _render(scene: Path, out: Path, mode: str = "ids", size: tuple[int, int] = (48, 32),

@@ -22,6 +22,7 @@ from runtime import render as render_mod
 from runtime import synthetic as syn
 from runtime.container import write_scene
 from runtime.render import BACKGROUND, RenderError, fit_camera, png_chunks
+from tests.support.devices import lavapipe_or_skip
 from tests.support.pictures import decode_png
 
 
@@ -80,16 +81,6 @@ def test_png_stream_decodes_to_the_blocks_it_was_given() -> None:
 
 # --- on a device ------------------------------------------------------------------------------
 
-def _device_or_skip() -> None:
-    pytest.importorskip("vulkan")
-    from runtime.device import Device, DeviceError
-
-    try:
-        Device(prefer="lavapipe").close()
-    except DeviceError as exc:
-        pytest.skip(f"no Vulkan ray tracing device: {exc}")
-
-
 @pytest.mark.vulkan
 def test_largest_resolution_traces_in_bounded_tiles(tmp_path: Path,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
@@ -99,7 +90,7 @@ def test_largest_resolution_traces_in_bounded_tiles(tmp_path: Path,
     and the shading are stand-ins that cost nothing here, and the PNG is compressed at level
     1, so that 2^28 pixels take seconds. The camera is given, so the default camera's probe
     adds no trace call.)"""
-    _device_or_skip()
+    lavapipe_or_skip()
     from runtime.resources import GpuScene
     from runtime.rt_pipeline import HIT_DTYPE
 
@@ -144,7 +135,7 @@ def test_largest_resolution_traces_in_bounded_tiles(tmp_path: Path,
 @pytest.mark.vulkan
 def test_a_picture_traced_in_small_tiles_equals_one_traced_whole(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    _device_or_skip()
+    lavapipe_or_skip()
     scene = _scene_at(tmp_path / "s.hscene", 1.0)
     whole, tiled = tmp_path / "whole.png", tmp_path / "tiled.png"
     render_mod.render(scene, whole, 40, 30, "ids", prefer="lavapipe")
