@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import save_chart
 from tests.support.builds import asset_tree
 from tests.support.gltf_reference import compressed
 from tests.support.paths import CORPUS_DIR, REPO_ROOT
@@ -256,6 +257,4 @@ def _chart(r: dict[str, Any], path: Path) -> None:
     scale.set_ylabel("cold build wall seconds")
     scale.set_title(f"scaling with --jobs ({r['cores']} cores)")
     scale.set_xticks(jobs)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import save_chart
 from tests.support.compressed import COMPRESSED_DIR
 from tests.support.paths import REPO_ROOT
 
@@ -215,9 +216,7 @@ def _chart(result: dict[str, Any], path: Path) -> None:
     ax.set_title("whole file: cook against gltf-transform copy")
     ax.set_xticks(x, [r["file"] for r in rows], rotation=60, ha="right", fontsize=6)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)
 
 
 if __name__ == "__main__":

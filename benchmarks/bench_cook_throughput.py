@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import print_quick_run, save_chart
 from tests.support.gltf import GltfBuilder
 from tests.support.meshes import plane_grid
 from tests.support.paths import CORPUS_DIR
@@ -122,13 +123,8 @@ def _chart(rows: list[dict[str, Any]], path: Path) -> None:
     ax.set_title("Cook throughput against model size")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)
 
 
 if __name__ == "__main__":
-    import sys
-
-    print(json.dumps(run(Path(sys.argv[1] if len(sys.argv) > 1 else "build/bench"), True),
-                     indent=1))
+    print_quick_run(run)

@@ -13,30 +13,16 @@ recorded in the JSON.
 
 from __future__ import annotations
 
-import ctypes
-import glob
 import json
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import one_blas_thread, save_chart
 from runtime import culling
 from runtime import format as fmt
-
-
-def _openblas() -> ctypes.CDLL | None:
-    here = os.path.join(os.path.dirname(np.__file__), "..", "numpy.libs", "*openblas*")
-    for path in glob.glob(here):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        if hasattr(lib, "scipy_openblas_set_num_threads64_"):
-            return lib
-    return None
 
 
 def _best(fn: Callable[..., object], args: tuple, repeat: int) -> float:
@@ -88,15 +74,8 @@ def _bandwidth(nbytes: int, repeat: int) -> float:
 
 def run(out_dir: Path, quick: bool) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
-    blas = _openblas()
-    threads_before = blas.scipy_openblas_get_num_threads64_() if blas else None
-    if blas:
-        blas.scipy_openblas_set_num_threads64_(1)
-    try:
-        return _run(out_dir, quick, blas is not None, threads_before)
-    finally:
-        if blas and threads_before:
-            blas.scipy_openblas_set_num_threads64_(threads_before)
+    with one_blas_thread() as threads_before:
+        return _run(out_dir, quick, threads_before is not None, threads_before)
 
 
 def _run(out_dir: Path, quick: bool, pinned: bool, threads_before: int | None) -> dict:
@@ -219,6 +198,4 @@ def _chart(path: Path, rows: list[dict], bound: dict) -> None:
     b.grid(True, which="both", alpha=0.3)
     b.legend()
     b.set_title("time vs false-positive rate (vs exact)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)

@@ -29,6 +29,7 @@ from benchmarks.bench_tangents import (
     mirrored_torus,
     write_torus_glb,
 )
+from benchmarks.common import save_chart
 from tests.support.peak_memory import cook_measured, run_measured
 
 SIZES = (10_000, 100_000, 1_000_000, 4_000_000, 16_000_000)
@@ -115,9 +116,7 @@ def _chart(rows: list[dict[str, Any]], peers: list[str], path: Path) -> None:
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)
 
 
 def run(out_dir: Path, quick: bool) -> dict:

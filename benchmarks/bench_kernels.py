@@ -10,7 +10,7 @@ Also the compiler's cost: a fresh process's first call with an empty cache (comp
 the cache that run wrote.
 
 Timed in CPU seconds of this process on one core: numba runs these loops single-threaded and
-OpenBLAS is pinned to one thread (`bench_culling._openblas`) while numpy is timed.
+OpenBLAS is pinned to one thread (`benchmarks.common.one_blas_thread`) while numpy is timed.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_culling import _openblas
 from benchmarks.bench_tangents import mirrored_torus
+from benchmarks.common import one_blas_thread, save_chart
 from cooker import compile as compile_stage
 from cooker import group_rows, kernels, order, weld
 from runtime import format as fmt
@@ -160,15 +160,8 @@ def first_and_cached_run() -> dict:
 
 def run(out_dir: Path, quick: bool) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
-    blas = _openblas()
-    threads_before = blas.scipy_openblas_get_num_threads64_() if blas else None
-    if blas:
-        blas.scipy_openblas_set_num_threads64_(1)
-    try:
-        return _run(out_dir, quick, blas is not None)
-    finally:
-        if blas and threads_before:
-            blas.scipy_openblas_set_num_threads64_(threads_before)
+    with one_blas_thread() as threads_before:
+        return _run(out_dir, quick, threads_before is not None)
 
 
 def _run(out_dir: Path, quick: bool, pinned: bool) -> dict:
@@ -227,6 +220,4 @@ def _chart(path: Path, rows: list[dict]) -> None:
                   "output), one core")
     ax.grid(True, which="both", axis="x", alpha=0.3)
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)

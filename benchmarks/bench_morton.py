@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import print_quick_run, save_chart
 from tests.support.gltf import GltfBuilder
 from tests.support.meshes import plane_grid
 from tests.support.paths import CORPUS_DIR
@@ -191,13 +192,8 @@ def _chart(result: dict[str, Any], path: Path) -> None:
         ax.set_xticks(x, scenes, rotation=20, ha="right", fontsize=8)
         ax.legend()
     fig.suptitle(f"Morton against source order on {result['device']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)
 
 
 if __name__ == "__main__":
-    import sys
-
-    print(json.dumps(run(Path(sys.argv[1] if len(sys.argv) > 1 else "build/bench"), True),
-                     indent=1))
+    print_quick_run(run)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import save_chart
 from runtime import format as fmt
 from runtime import synthetic as syn
 
@@ -234,6 +235,4 @@ def _chart(result: dict, path: Path) -> None:
     tris = v[names[0]]["stats"]["triangles"]
     fig.suptitle(f"{result['device']}: {tris / 1e6:.2f}M triangles, "
                  f"{len(v) and v[names[0]]['stats']['blas_count']} BLAS")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)

@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import save_chart
+
 TOLERANCES: list[tuple[str, float | None]] = [("off", None), ("exact", 0.0), ("1e-7", 1e-7),
                                               ("1e-6", 1e-6), ("1e-5", 1e-5), ("1e-4", 1e-4)]
 CORPUS_MODELS = ["VirtualCity/VC.gltf", "SimpleInstancing/SimpleInstancing.gltf",
@@ -153,6 +155,4 @@ def _chart(accuracy: dict[str, dict[str, Any]], memory: dict[str, Any], path: Pa
         ax.set_title(f"generated level on {next(iter(done.values()))['device']}")
     else:
         ax.set_title("no Vulkan device: memory not measured")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)

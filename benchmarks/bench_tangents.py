@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import save_chart
 from cooker import mikktspace
 from cooker.tangents import corner_tangents
 from tests.support import gltf_reference as gr
@@ -366,6 +367,4 @@ def _chart(rows: list[dict], cook: dict, path: Path) -> None:
         bx.text(v, y, f" {v:.2f} s", va="center", fontsize=8)
     bx.set_xlabel("seconds, whole process")
     bx.set_title(f"Cook of the torus ({cook.get('triangles', 0)} triangles)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)

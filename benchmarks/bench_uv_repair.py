@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from benchmarks.common import save_chart
 from cooker import normals as nm
 from cooker import repair, uv_atlas
 from cooker.uv_atlas import AtlasOptions
@@ -209,9 +210,7 @@ def plot(result: dict, path: pathlib.Path) -> None:
     axes[2].set_xticklabels(steps, rotation=35, ha="right", fontsize=8)
     axes[2].set(ylabel="ms (log)", yscale="log", title="repair --repair full: time per step")
     axes[2].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_chart(fig, path)
 
 
 def run(out_dir: pathlib.Path, quick: bool) -> dict:
