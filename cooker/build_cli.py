@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from .terminal import printable
+
 if TYPE_CHECKING:
     from .build import Job, JobResult
     from .cook import CookOptions, CookReport
@@ -303,19 +305,13 @@ class Progress:
     def _line(self, r: JobResult) -> str:
         where = f"[{self.done}/{self.total}]"
         if r.failed:
-            return f"{where} FAILED {r.code} {_printable(r.name)}: {_printable(r.message or '')}"
-        return (f"{where} {r.status} {r.cache:<4} {r.seconds:8.3f}s {_printable(r.name)}: "
+            return f"{where} FAILED {r.code} {printable(r.name)}: {printable(r.message or '')}"
+        return (f"{where} {r.status} {r.cache:<4} {r.seconds:8.3f}s {printable(r.name)}: "
                 f"{r.triangles} triangles, {r.output_bytes} bytes")
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
-
-def _printable(text: str) -> str:
-    """Control characters (a hostile file name, a message quoting one) as escapes: a log line
-    stays one line and a terminal never receives an escape sequence from an asset."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 def _summary_line(results: Sequence[JobResult], seconds: float) -> str:

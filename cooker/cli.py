@@ -19,6 +19,7 @@ from runtime.files import FileId, OutputError, check_output, identities, write_o
 from . import __version__
 from .build_cli import build_cmd, cache_group, cached_cook
 from .errors import CookError, output_error
+from .terminal import printable
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE, EXIT_INTERNAL = 0, 1, 2, 3
 # Start-up: every command imports what it needs when it runs (numpy, the cooker's stages, the
@@ -152,26 +153,26 @@ def cook_cmd(source: Path, output: Path, order: str, tangents: str, tangent_meth
     except runtime.SceneFormatError as exc:
         # The writer runs the readers' checker on the cook's own tables: a refusal there is a
         # bug of the cooker, not a fault of the user's input.
-        click.echo(f"internal error: E_INTERNAL: {_printable(str(source))}: the cooked tables "
+        click.echo(f"internal error: E_INTERNAL: {printable(str(source))}: the cooked tables "
                    f"failed the scene checker ({exc.code.value}: {exc.reason}); please report "
                    "it with the file", err=True)
         raise click.exceptions.Exit(EXIT_INTERNAL) from None
     for w in [] if quiet else report.warnings:  # the notices' summary line among them
-        click.echo(f"warning: {_printable(str(source))}: {_printable(w)}", err=True)
+        click.echo(f"warning: {printable(str(source))}: {printable(w)}", err=True)
     _print_report(report, source, output, verbose, quiet)
 
 
 def _print_report(report: Any, source: Path, output: Path, verbose: bool, quiet: bool) -> None:
     if verbose:
         total = sum(report.timings.values())
-        click.echo(f"{_printable(str(source))} -> {_printable(str(output))}: "
+        click.echo(f"{printable(str(source))} -> {printable(str(output))}: "
                    f"{report.file_bytes} bytes in {total * 1000:.1f} ms")
         for stage, seconds in report.timings.items():
             click.echo(f"  {stage:<10} {seconds * 1000:9.2f} ms")
         for stage, values in report.stats.items():
             click.echo(f"  [{stage}] " + ", ".join(f"{k}={_brief(v)}" for k, v in values.items()))
     elif not quiet:
-        click.echo(f"{_printable(str(output))}: {report.file_bytes} bytes")
+        click.echo(f"{printable(str(output))}: {report.file_bytes} bytes")
 
 
 def _recover(value: str) -> float | None:
@@ -217,7 +218,7 @@ def compile_cmd(level: Path, output: Path, order: str, tangents: str, tangent_me
                            cache_dir=None if no_cache else (cache_dir or default_cook_cache()))
     _, report = compile_level(level, output, options)
     for w in report.warnings:
-        click.echo(f"warning: {_printable(str(level))}: {w}", err=True)
+        click.echo(f"warning: {printable(str(level))}: {w}", err=True)
     _print_report(report, level, output, verbose, quiet)
 
 
@@ -239,8 +240,8 @@ def inspect_cmd(scene: Path, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(summary, sort_keys=True))
         return
-    click.echo(f"{_printable(str(scene))}  (format v{summary['format_version']}, "
-               f"{summary['file_bytes']} bytes, source {_printable(str(summary['source']))})")
+    click.echo(f"{printable(str(scene))}  (format v{summary['format_version']}, "
+               f"{summary['file_bytes']} bytes, source {printable(str(summary['source']))})")
     for key in ("vertices", "indices", "triangles", "meshes", "instances", "blas_groups",
                 "geometries", "tlas_instances", "tlas_duplicates_dropped",
                 "dedup_groups_merged", "dedup_bytes_saved", "recovered_instances", "materials",
@@ -250,14 +251,6 @@ def inspect_cmd(scene: Path, as_json: bool) -> None:
     for mesh, atlas in sorted(summary["atlases"].items(), key=lambda kv: int(kv[0])):
         click.echo(f"  atlas of mesh {mesh:<16} {atlas['width']}x{atlas['height']}, "
                    f"{atlas['charts']} charts, utilisation {atlas['utilisation']:.3f}")
-
-
-def _printable(text: str) -> str:
-    """`text` safe for a terminal: control characters, lone surrogates and other unprintable
-    characters as Python escapes (a file's metadata names its source as it likes)."""
-    if text.isprintable():
-        return text
-    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
 
 
 def inspect_summary(path: Path) -> dict[str, Any]:
@@ -453,14 +446,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rv = cli.main(args=argv, prog_name="himalaya-cook", standalone_mode=False)
     except CookError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {printable(str(exc))}", err=True)
         return EXIT_INVALID
     except OutputError as exc:  # an output any command writes (a cache copy included)
-        click.echo(f"error: {_printable(str(output_error(str(exc.filename or ''), exc)))}",
+        click.echo(f"error: {printable(str(output_error(str(exc.filename or ''), exc)))}",
                    err=True)
         return EXIT_INVALID
     except runtime.SceneFormatError as exc:  # a user's .hscene (inspect, render) is malformed
-        click.echo(f"error: {_printable(exc.path)}: {exc.code.value}: {exc.reason}", err=True)
+        click.echo(f"error: {printable(exc.path)}: {exc.code.value}: {exc.reason}", err=True)
         return EXIT_INVALID
     except click.exceptions.Exit as exc:
         return int(exc.exit_code)

@@ -21,8 +21,9 @@ import runtime
 from cooker.cli import main as cli_main
 from cooker.cook import cook
 from cooker.errors import Code, CookError
+from cooker.terminal import printable
 from cooker.validate import ValidateConfig, render_junit, render_text, validate_file
-from cooker.validate.reports import printable, xml_safe
+from cooker.validate.reports import xml_safe
 from tests.support.gltf import quad_gltf, write_gltf
 
 HUGE = 10 ** 400

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from xml.etree import ElementTree as ET
 
 from ..findings import Finding, Severity
+from ..terminal import printable
 
 _XML_FORBIDDEN = re.compile("[^\t\n\r\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
 
@@ -25,22 +26,6 @@ def xml_safe(text: str) -> str:
     `<&"` but writes these as they are, and one of them makes the whole report unreadable."""
     return _XML_FORBIDDEN.sub(lambda m: repr(m.group())[1:-1] if ord(m.group()) < 0x100
                               else f"\\u{ord(m.group()):04x}", text)
-
-
-def printable(text: str) -> str:
-    """`text` safe for a terminal and a UTF-8 log: what is not printable (C0 and C1 controls,
-    DEL, lone surrogates, bidirectional and other format characters) as a Python escape, the
-    bytes of a non-UTF-8 file name (surrogate-escaped by the OS layer) as `\\xff`."""
-    if text.isprintable():
-        return text
-    return "".join(c if c.isprintable() else _escape(c) for c in text)
-
-
-def _escape(c: str) -> str:
-    code = ord(c)
-    if 0xDC80 <= code <= 0xDCFF:  # os.fsdecode's surrogateescape of one undecodable byte
-        return f"\\x{code - 0xDC00:02x}"
-    return ascii(c)[1:-1]
 
 
 @dataclass
