@@ -22,18 +22,28 @@ tell the task that killed a worker from the others that were queued on it, so a 
 on is run once more here, alone (no other task of this build on the cluster): only if it takes
 its worker down again is it reported failed, `E_WORKER`, and every other asset completes.
 
+A build never waits forever. The scheduler keeps a task whose workers are all gone waiting for
+a new one; a farm whose workers were stopped, or whose nannies restart workers that die again
+as they start (a memory limit below a fresh worker's size, a broken environment), would hold
+the build there for good. So while no result arrives, the build looks at the scheduler's
+workers every `LOOK_EVERY_S`; a worker counts as live when it has stayed up `STABLE_S` and is
+running (or, paused, still executing a task). With no live worker for `WORKER_WAIT_S`, every
+task not done is reported failed, `E_WORKER` ("no worker could run it"), and the build ends;
+the given-up tasks are not run alone then (there is nothing to run them on).
+
 Imported only when `--scheduler` is given (the CLI's start-up does not pay for dask).
 """
 
 from __future__ import annotations
 
 import os
+import time
 import uuid
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from .build import E_INTERNAL, Job, JobResult, run_job, worker_died_result
+from .build import E_INTERNAL, E_WORKER, Job, JobResult, run_job, worker_died_result
 
 EXTRA = "cluster"
 """The optional dependency group that installs dask.distributed: `pip install
@@ -41,7 +51,16 @@ EXTRA = "cluster"
 CONNECT_TIMEOUT_S = 30.0
 """How long the client waits to reach the scheduler before the build is a usage error."""
 WORKER_WAIT_S = 60.0
-"""How long a build waits for a first worker to join a scheduler that has none."""
+"""How long a build waits for a first worker to join a scheduler that has none, and, mid-build,
+how long it goes on with no live worker before the tasks not done are failed."""
+STABLE_S = 5.0
+"""How long a worker must have stayed up to count as live (at most half `WORKER_WAIT_S`): a
+nanny that restarts a worker dying as it starts shows a worker now and then, never a live one."""
+LOOK_EVERY_S = 1.0
+"""How often a build with no result arriving asks the scheduler for its workers."""
+POLL_S = 0.05
+"""How long the build sleeps between looks for finished tasks (results that arrive meanwhile
+are taken together: the poll costs latency, not throughput)."""
 
 
 class ClusterError(Exception):
@@ -98,6 +117,8 @@ class DaskExecutor:
         self.checked = False
         self.rerun_alone: list[int] = []
         """The jobs the scheduler gave up on that ran again alone (the indices `results` got)."""
+        self.stalled = False
+        """Whether the cluster went `WORKER_WAIT_S` without a live worker (`_Liveness`)."""
 
     def key(self, index: int, suffix: str = "") -> str:
         """The task key of job `index` of this build (what the dashboard and worker logs show);
@@ -141,47 +162,122 @@ class DaskExecutor:
         self.check(jobs, cache_dir)
         given_up: list[int] = []
         yield from self._run(range(len(jobs)), jobs, cache_dir, given_up, "")
-        self.rerun_alone = given_up
+        self.rerun_alone = [] if self.stalled else given_up
         for i in given_up:  # alone: a death now is the asset's, not a neighbour's
+            if self.stalled:
+                yield i, _no_worker(jobs[i])
+                continue
             lost: list[int] = []
             yield from self._run([i], jobs, cache_dir, lost, "-alone")
             if lost:
                 yield i, worker_died_result(jobs[i], self._detail())
 
     def _detail(self) -> str:
-        deaths = int(self.client.run_on_scheduler(_allowed_failures)) + 1
+        try:
+            deaths = int(self.client.run_on_scheduler(_allowed_failures)) + 1
+        except Exception:  # a scheduler that cannot run our function (no cooker installed there)
+            return "workers died running it, and again when it ran alone"
         return (f"{deaths} workers died running it (the scheduler's allowed-failures is "
                 f"{deaths - 1}), and {deaths} more when it ran alone")
 
     def _run(self, indices: Sequence[int], jobs: Sequence[Job], cache_dir: str | None,
              lost: list[int], suffix: str) -> Iterator[tuple[int, JobResult]]:
         """One task per job of `indices` (keys end in `suffix`: a rerun is a new task); the
-        jobs whose tasks the scheduler gave up on go to `lost`, the others are yielded."""
+        jobs whose tasks the scheduler gave up on go to `lost`, the others are yielded (failed,
+        `E_WORKER`, once the cluster has stalled: `_Liveness`)."""
         from distributed import KilledWorker, as_completed
 
+        if self.stalled:
+            yield from ((i, _no_worker(jobs[i])) for i in indices)
+            return
         keys = [self.key(i, suffix) for i in indices]
         futures = self.client.map(run_job, [jobs[i] for i in indices], cache_dir=cache_dir,
                                   key=keys, pure=False)
         where = {f.key: i for f, i in zip(futures, indices, strict=True)}
         pending = set(futures)
+        done = as_completed(futures, loop=self.client.loop)
+        liveness = _Liveness(self.client)
         try:
-            for fut in as_completed(futures, loop=self.client.loop):
-                pending.discard(fut)
-                i = where[fut.key]
-                if fut.status == "finished":
-                    result = fut.result()
-                else:
-                    exc = _exception(fut)
-                    if isinstance(exc, KilledWorker):
-                        lost.append(i)
-                        continue
-                    result = _not_run(jobs[i], exc)
-                fut.release()
-                yield i, result
+            while not done.is_empty():
+                batch = done.next_batch(block=False)
+                if not batch:
+                    if liveness.stalled():
+                        self.stalled = True
+                        break
+                    time.sleep(POLL_S)
+                    continue
+                liveness.progress()
+                for fut in batch:
+                    pending.discard(fut)
+                    i = where[fut.key]
+                    if fut.status == "finished":
+                        result = fut.result()
+                    else:
+                        exc = _exception(fut)
+                        if isinstance(exc, KilledWorker):
+                            lost.append(i)
+                            continue
+                        result = _not_run(jobs[i], exc)
+                    fut.release()
+                    yield i, result
+            stuck = sorted(where[f.key] for f in pending)
+            if stuck:
+                self.client.cancel(list(pending))
+                pending.clear()
+                yield from ((i, _no_worker(jobs[i])) for i in stuck)
         finally:
             if pending:  # closed early (fail-fast): what has not started never starts
                 self.client.cancel(list(pending))
         lost.sort()
+
+
+class _Liveness:
+    """Whether a build's cluster can still make progress (the module docstring, "never waits
+    forever"): the time since a result arrived or a live worker was seen."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        self.wait_s = WORKER_WAIT_S
+        self.stable_s = min(STABLE_S, WORKER_WAIT_S / 2)
+        self.first_seen: dict[str, float] = {}
+        self.last_live = self.last_look = time.monotonic()
+
+    def progress(self) -> None:
+        """A result arrived: the cluster is working."""
+        self.last_live = time.monotonic()
+
+    def stalled(self) -> bool:
+        """True once no live worker has been seen for `WORKER_WAIT_S` (asks the scheduler at
+        most every `LOOK_EVERY_S`)."""
+        now = time.monotonic()
+        if now - self.last_look >= LOOK_EVERY_S:
+            self.last_look = now
+            workers = _workers(self.client)
+            self.first_seen = {a: self.first_seen.get(a, now) for a in workers}
+            if any(working and now - self.first_seen[a] >= self.stable_s
+                   for a, working in workers.items()):
+                self.last_live = now
+        return now - self.last_live > self.wait_s
+
+
+def _workers(client: Any) -> dict[str, bool]:
+    """The scheduler's workers, each with whether it can run a task now (running, or paused
+    while it executes one); none when the scheduler cannot be asked."""
+    try:
+        info = client.scheduler_info(n_workers=-1)["workers"]
+    except (OSError, TimeoutError):
+        return {}
+    return {address: w.get("status") == "running"
+            or w.get("metrics", {}).get("task_counts", {}).get("executing", 0) > 0
+            for address, w in info.items()}
+
+
+def _no_worker(job: Job) -> JobResult:
+    """A job left undone when the cluster had no live worker for `WORKER_WAIT_S`."""
+    return JobResult(job.name, job.source, job.output, "failed", code=E_WORKER,
+                     message=f"no worker could run {job.source}: the scheduler had no live "
+                             f"worker for {WORKER_WAIT_S:g} s (workers stopped or died and "
+                             "none replaced them, or they kept dying as they started)")
 
 
 def _allowed_failures(dask_scheduler: Any = None) -> int:

@@ -5,6 +5,10 @@ workers may use `WORKER_MEMORY` each: the nanny kills a worker past 95% of it, a
 memory limit (or the OOM killer) would, which is how a real asset kills its worker every time
 here: one whose cook needs more memory than that. No test hook runs in the product: workers
 are killed from the test's side, by pid, while they cook.
+
+Every build here runs under `_within(BUILD_TIMEOUT_S, ...)`: a regression that makes a build
+wait forever fails its test (with every thread's stack) instead of hanging the suite, and each
+test starts only once both workers are up again (`cluster`).
 """
 
 from __future__ import annotations
@@ -13,9 +17,11 @@ import json
 import os
 import shutil
 import signal
+import sys
 import threading
 import time
-from collections.abc import Iterator
+import traceback
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,35 +36,89 @@ from tests.support.paths import CORPUS_DIR
 distributed = pytest.importorskip("distributed")
 from cooker.cluster import DaskExecutor, worker_view  # noqa: E402  (needs distributed)
 
-WORKER_MEMORY = 256 << 20
-"""Each worker's memory limit: a worker that has cooked small assets holds ~90 MiB, one
-cooking `SLOW_GRID` ~120 MiB, one cooking `HUGE_VERTICES` vertices over 500 MiB."""
+WORKER_MEMORY = 400 << 20
+"""Each worker's memory limit (the nanny kills at 95%, 380 MiB). A worker that has cooked small
+assets holds ~80 MiB, ~140 MiB at its peak cooking `SLOW_GRID`; with numba loaded (by an asset
+that needed MikkTSpace tangents or meshopt, and then by every large array: `cooker.group_rows`)
+~170 MiB, ~270 MiB cooking `SLOW_GRID`. A worker that cooks `HUGE_VERTICES` passes 450 MiB within
+a second or two and peaks past 1 GiB."""
 SLOW_GRID = 350
 """A quad grid of 2 * 350^2 triangles: cooks in about a second, long enough to be killed."""
-HUGE_VERTICES = 3_000_000
-"""A POSITION accessor this long (no buffer view: zeros, legal glTF) is within the cook's
-own memory budget, far past the worker's limit."""
+HUGE_VERTICES = 7_000_000
+"""A POSITION accessor this long (no buffer view: zeros, legal glTF) is within the cook's own
+memory budget (its estimate passes the default 4 GiB from ~8.5 M), far past the worker's limit."""
+WORKER_CONFIG = {"distributed.worker.memory.pause": False,
+                 "distributed.worker.memory.spill": False,
+                 "distributed.worker.memory.target": False}
+"""The workers' memory settings, passed to the nannies in dotted form so that every worker they
+restart gets them too (settings nested under "distributed" are not carried past the first)."""
+BUILD_TIMEOUT_S = 180.0
+"""The most a build of this module may take (each takes seconds, ~20 s at worst on a loaded
+machine); past it the test fails instead of hanging."""
 CORPUS_FILES = ("Box/Box.gltf", "BoxInterleaved/BoxInterleaved.gltf",
                 "BoxTextured_Binary/BoxTextured.glb", "BoxVertexColors/BoxVertexColors.gltf")
 
 
-@pytest.fixture(scope="module")
-def cluster() -> Iterator[tuple[Any, Any]]:
+def _local_cluster(n_workers: int, memory_limit: int) -> Any:
+    """A `LocalCluster` of `n_workers` processes of one thread; no dashboard, and the
+    scheduler's HTTP server on a free port (not 8787, which another cluster may hold)."""
     import dask
 
-    with dask.config.set({"distributed.worker.memory.terminate": 0.95,
-                          "distributed.worker.memory.pause": False,
-                          "distributed.worker.memory.spill": False,
-                          "distributed.worker.memory.target": False}):
-        lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                      dashboard_address=None, memory_limit=WORKER_MEMORY,
-                                      silence_logs=50)
+    with dask.config.set({"distributed.worker.memory.terminate": 0.95}):  # read by the nannies
+        return distributed.LocalCluster(
+            n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}, memory_limit=memory_limit,
+            silence_logs=50, config=WORKER_CONFIG)
+
+
+@pytest.fixture(scope="module")
+def module_cluster() -> Iterator[tuple[Any, Any]]:
+    lc = _local_cluster(2, WORKER_MEMORY)
     client = distributed.Client(lc, set_as_default=False)
     try:
         yield lc, client
     finally:
         client.close()
         lc.close()
+
+
+@pytest.fixture
+def cluster(module_cluster: tuple[Any, Any]) -> tuple[Any, Any]:
+    """The module's cluster once both its workers are up and running (a worker killed by the
+    test before may still be restarting)."""
+    client = module_cluster[1]
+    client.wait_for_workers(2, timeout=60)
+    deadline = time.monotonic() + 60
+    while not all(w["status"] == "running" for w in client.scheduler_info()["workers"].values()):
+        assert time.monotonic() < deadline, "the test cluster's workers did not come back"
+        time.sleep(0.05)
+    pause = client.run(lambda dask_worker: dask_worker.memory_manager.memory_pause_fraction)
+    assert set(pause.values()) == {False}  # restarted workers too (`WORKER_CONFIG`)
+    return module_cluster
+
+
+def _within(seconds: float, fn: Callable[..., Any], *args: Any) -> Any:
+    """`fn(*args)` in a thread; fails the test, with every thread's stack, past `seconds`."""
+    out: list[Any] = []
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            out.append(fn(*args))
+        except BaseException as exc:  # re-raised in the test's thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True, name="build-under-test")
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        frames = sys._current_frames()
+        stacks = "\n".join(f"--- {t.name}\n" + "".join(traceback.format_stack(frames[t.ident]))
+                           for t in threading.enumerate() if t.ident in frames)
+        pytest.fail(f"the build did not end within {seconds:g} s:\n{stacks}")
+    if errors:
+        raise errors[0]
+    return out[0]
 
 
 @pytest.fixture
@@ -72,6 +132,11 @@ def allowed_failures(cluster: tuple[Any, Any]) -> Iterator[Any]:
 
     yield set_to
     scheduler.allowed_failures = before
+
+
+def _cook(args: list[str]) -> int:
+    """`himalaya-cook ARGS`' exit code, the run bounded by `BUILD_TIMEOUT_S`."""
+    return int(_within(BUILD_TIMEOUT_S, main, args))
 
 
 def _sources(root: Path) -> Path:
@@ -108,8 +173,8 @@ def test_a_cluster_build_writes_the_bytes_and_report_of_a_local_jobs_1_build(
     (src / "broken.gltf").write_text("{", encoding="utf-8")  # a failure is reported alike
     address = cluster[0].scheduler_address
     for name, where in (("local", ["-j", "1"]), ("dask", ["--scheduler", address])):
-        rc = main(["build", str(src), "--out-dir", str(tmp_path / name), "-q", "--no-cache",
-                   "--report", str(tmp_path / f"{name}.json"), *where])
+        rc = _cook(["build", str(src), "--out-dir", str(tmp_path / name), "-q", "--no-cache",
+                    "--report", str(tmp_path / f"{name}.json"), *where])
         assert rc == 1  # broken.gltf
     local, dask_ = tree_bytes(tmp_path / "local"), tree_bytes(tmp_path / "dask")
     assert dask_ == local and len(local) >= 4
@@ -123,8 +188,8 @@ def test_a_cluster_build_shares_the_cache_with_local_builds(
     asset_tree(src, 3)
     cache = tmp_path / "cache"
     address = cluster[0].scheduler_address
-    assert main(["build", str(src), "--out-dir", str(tmp_path / "a"), "-q", "--cache-dir",
-                 str(cache), "--scheduler", address, "--report", str(tmp_path / "a.json")]) == 0
+    assert _cook(["build", str(src), "--out-dir", str(tmp_path / "a"), "-q", "--cache-dir",
+                  str(cache), "--scheduler", address, "--report", str(tmp_path / "a.json")]) == 0
     assert main(["build", str(src), "--out-dir", str(tmp_path / "b"), "-q", "--cache-dir",
                  str(cache), "-j", "1", "--report", str(tmp_path / "b.json")]) == 0
     assert [a["cache"] for a in _report(tmp_path / "a.json")["assets"]] == ["miss"] * 3
@@ -162,7 +227,7 @@ def test_a_worker_killed_mid_build_has_its_task_rerun_and_no_partial_output(
                               args=(client, executor.key(slow), killed, stop))
     killer.start()
     try:
-        results = run_jobs(jobs, executor, None)
+        results = _within(BUILD_TIMEOUT_S, run_jobs, jobs, executor, None)
     finally:
         stop.set()
         killer.join()
@@ -188,9 +253,9 @@ def test_an_asset_that_kills_its_worker_every_time_fails_after_the_retries_alone
     src = tmp_path / "src"
     asset_tree(src, 4)
     _huge(src / "huge")
-    rc = main(["build", str(src), "--out-dir", str(tmp_path / "dask"), "--no-cache",
-               "--scheduler", cluster[0].scheduler_address, "--report",
-               str(tmp_path / "dask.json")])
+    rc = _cook(["build", str(src), "--out-dir", str(tmp_path / "dask"), "--no-cache",
+                "--scheduler", cluster[0].scheduler_address, "--report",
+                str(tmp_path / "dask.json")])
     assert rc == 1
     assert "FAILED E_WORKER huge/huge.gltf" in capsys.readouterr().err
     report = _report(tmp_path / "dask.json")
@@ -202,6 +267,53 @@ def test_an_asset_that_kills_its_worker_every_time_fails_after_the_retries_alone
     others = [j for j in discover([src], tmp_path / "local") if j.name != "huge/huge.gltf"]
     run_jobs(others, _local(), None)
     assert tree_bytes(tmp_path / "dask") == tree_bytes(tmp_path / "local")
+
+
+def _stop_workers(lc: Any) -> None:
+    """Stop the cluster's workers for good (a farm's workers shut down)."""
+    lc.scale(0)
+
+
+def _storm(lc: Any) -> None:
+    """Make the nanny kill each worker it starts as it starts (its memory limit below a fresh
+    worker's size), restarting it again and again."""
+    for nanny in lc.workers.values():
+        nanny.memory_manager.memory_limit = 16 << 20
+
+
+@pytest.mark.parametrize("break_cluster", [_stop_workers, _storm],
+                         ids=["workers-stopped", "restart-storm"])
+def test_a_build_left_without_a_live_worker_fails_the_rest_with_e_worker_and_ends(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        break_cluster: Callable[[Any], None]) -> None:
+    import cooker.cluster
+
+    monkeypatch.setattr(cooker.cluster, "WORKER_WAIT_S", 2.0)
+    src = tmp_path / "src"
+    asset_tree(src, 3)
+    jobs = discover([src], tmp_path / "out")
+    lc = _local_cluster(1, WORKER_MEMORY)
+    client = distributed.Client(lc, set_as_default=False)
+    try:
+        executor = DaskExecutor(client)
+        executor.check(jobs, None)  # a healthy cluster when the build starts
+        break_cluster(lc)
+        deadline = time.monotonic() + 60
+        while client.scheduler_info()["workers"]:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        t0 = time.monotonic()
+        results = _within(BUILD_TIMEOUT_S, run_jobs, jobs, executor, None)
+        seconds = time.monotonic() - t0
+    finally:
+        client.close()
+        lc.close()
+    assert [(r.status, r.code) for r in results] == [("failed", E_WORKER)] * 3
+    assert all(r.message is not None and r.message.startswith(f"no worker could run {r.source}")
+               for r in results)
+    assert executor.stalled and executor.rerun_alone == []
+    assert 2.0 <= seconds < 2.0 + 30
+    assert not (tmp_path / "out").exists()
 
 
 def test_without_the_cluster_extra_scheduler_is_a_usage_error_naming_it(
