@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from runtime import format as fmt
-from runtime.files import read_regular
+from runtime.files import read_regular, remove_temporaries
 
 SOURCE_SUFFIXES = (".gltf", ".glb")
 MAX_MANIFEST_BYTES = 16 << 20
@@ -422,7 +422,10 @@ class LocalExecutor:
 
     def _pool(self, indices: Sequence[int] | range, jobs: Sequence[Job], cache_dir: str | None,
               workers: int, lost: list[int]) -> Iterator[tuple[int, JobResult]]:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
+        ctx = _mp_context()
+        started = ctx.SimpleQueue()  # each worker's pid, so a broken pool's leftovers can go
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                   initializer=_report_pid, initargs=(started,))
         try:
             futures: dict[Future[JobResult], int] = {
                 pool.submit(self.fn, jobs[i], cache_dir): i for i in indices}
@@ -438,7 +441,19 @@ class LocalExecutor:
                 yield i, result
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            if lost:  # a killed worker cannot remove the temporary of the output it was writing
+                pids = set()
+                while not started.empty():
+                    pids.add(started.get())
+                for folder in sorted({os.path.dirname(jobs[i].output) for i in indices}):
+                    remove_temporaries(folder, pids)
+            started.close()
         lost.sort()
+
+
+def _report_pid(started: Any) -> None:
+    """Pool initializer: tell the parent this worker's pid."""
+    started.put(os.getpid())
 
 
 def _mp_context() -> Any:

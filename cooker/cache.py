@@ -41,7 +41,6 @@ import numpy as np
 
 from runtime import format as fmt
 from runtime.files import (
-    TEMP_PREFIX,
     TEMP_SUFFIX,
     FileId,
     check_output,
@@ -49,6 +48,7 @@ from runtime.files import (
     read_regular,
     read_up_to,
     reason,
+    temp_prefix,
     write_atomic,
     write_output,
 )
@@ -287,7 +287,7 @@ def _link(entry: Entry, output: Path, protect: Collection[FileId]) -> bool:
         return False
     folder = output.parent
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f"{TEMP_PREFIX}{os.urandom(4).hex()}{TEMP_SUFFIX}"
+    tmp = folder / f"{temp_prefix()}{os.urandom(4).hex()}{TEMP_SUFFIX}"
     try:
         os.link(entry.path, tmp)
     except OSError:

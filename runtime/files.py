@@ -47,7 +47,8 @@ DEFAULT_MODE = 0o666
 """Permission bits before the umask, as `open(2)` creates files: outputs are shared artefacts,
 while `mkstemp` alone would leave them 0600."""
 TEMP_PREFIX, TEMP_SUFFIX = ".hc-", ".tmp"
-"""The temporary file of an atomic write: `.hc-` + 8 random characters + `.tmp`, 16 bytes."""
+"""The temporary file of an atomic write: `.hc-` + the writer's pid + `-` + 8 random characters
++ `.tmp`, at most 24 bytes. The pid lets whoever saw that writer die remove what it left."""
 
 _READ_CHUNK = 64 << 20
 """Largest single read past the size `fstat` reported (a growing or size-less file)."""
@@ -269,11 +270,31 @@ def _check_parent(path: Path) -> None:
         return
 
 
+def temp_prefix(pid: int | None = None) -> str:
+    """The start of the temporary names process `pid` (this one by default) writes."""
+    return f"{TEMP_PREFIX}{os.getpid() if pid is None else pid}-"
+
+
+def remove_temporaries(folder: str | os.PathLike[str], pids: Collection[int]) -> int:
+    """Unlink the temporaries that the processes `pids` left in `folder`; the count removed.
+
+    Only for writers the caller knows are dead (a worker pool that broke): a killed process
+    cannot remove its own temporary, and a name with a live writer's pid is never touched.
+    """
+    removed = 0
+    for pid in pids:
+        for tmp in Path(folder).glob(f"{temp_prefix(pid)}*{TEMP_SUFFIX}"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+                removed += 1
+    return removed
+
+
 def _replace(path: Path, parts: Iterable[Chunk], mode: int, protect: Collection[FileId]) -> None:
     """Temporary file, fsync, rename, fsync the folder; the temporary goes on any failure."""
     folder = path.parent
     folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, suffix=TEMP_SUFFIX, dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(), suffix=TEMP_SUFFIX, dir=folder)
     try:
         os.fchmod(fd, mode & ~_umask())
         with os.fdopen(fd, "wb") as f:

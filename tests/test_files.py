@@ -398,3 +398,16 @@ def test_a_cook_cache_entry_that_is_not_a_regular_file_is_a_miss(tmp_path: Path,
     proc = run_cli(*args)
     assert proc.returncode == 0, proc.stderr
     assert out.read_bytes() == cook(src, None)[0]
+
+
+def test_temporaries_of_dead_writers_are_removed_and_live_ones_kept(tmp_path: Path) -> None:
+    """A killed worker cannot remove the temporary it was writing; its pool's parent can, by the
+    pid in the name, without touching what a live writer (this process) is writing."""
+    dead = 2 ** 22 + 12345  # above the default pid_max: never a live process here
+    ours = tmp_path / f"{files.temp_prefix()}abcd1234{files.TEMP_SUFFIX}"
+    left = tmp_path / f"{files.temp_prefix(dead)}abcd1234{files.TEMP_SUFFIX}"
+    other = tmp_path / f"{files.temp_prefix(dead)}x.hscene"
+    for p in (ours, left, other):
+        p.write_bytes(b"partial")
+    assert files.remove_temporaries(tmp_path, {dead}) == 1
+    assert ours.exists() and other.exists() and not left.exists()
