@@ -17,7 +17,7 @@ Writes (`write_output`, `write_atomic`):
 * A regular file (or a new name) is written atomically: a temporary file in the target folder is
   written and fsync'ed, renamed over the target (atomic on POSIX within one file system), and the
   folder is fsync'ed so the rename survives a crash. The temporary name is short and does not
-  grow with the target's (`.hc-XXXXXXXX.tmp`), so every name the file system allows works.
+  grow with the target's (`.hc-PID-XXXXXXXX.tmp`), so every name the file system allows works.
   A failure at any point leaves the previous file (or none) and no temporary behind.
 * A character device or a FIFO that already exists is written through, never replaced: `-o
   /dev/null` and `-o /dev/stdout` work, and a FIFO gets the bytes its reader waits for. A FIFO
