@@ -185,6 +185,9 @@ class DaskExecutor:
         """One task per job of `indices` (keys end in `suffix`: a rerun is a new task); the
         jobs whose tasks the scheduler gave up on go to `lost`, the others are yielded (failed,
         `E_WORKER`, once the cluster has stalled: `_Liveness`)."""
+        from asyncio import CancelledError as TaskCancelled
+        from concurrent.futures import CancelledError as FutureCancelled
+
         from distributed import KilledWorker, as_completed
 
         if self.stalled:
@@ -214,7 +217,11 @@ class DaskExecutor:
                         result = fut.result()
                     else:
                         exc = _exception(fut)
-                        if isinstance(exc, KilledWorker):
+                        lost_with_cluster = (KilledWorker, TaskCancelled, FutureCancelled, OSError)
+                        if isinstance(exc, lost_with_cluster):
+                            # The cluster, not the asset: its worker died, or the result was
+                            # lost with a worker or a connection. It runs again (alone, if the
+                            # scheduler gave up on it), never reported as the asset's error.
                             lost.append(i)
                             continue
                         result = _not_run(jobs[i], exc)
