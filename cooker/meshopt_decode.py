@@ -23,10 +23,9 @@ Invariants:
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
-import numba
 import numpy as np
+
+from runtime.jit import jit
 
 MODES = ("ATTRIBUTES", "TRIANGLES", "INDICES")
 FILTERS = ("NONE", "OCTAHEDRAL", "QUATERNION", "EXPONENTIAL", "COLOR")
@@ -47,16 +46,6 @@ _REASONS = {
 }
 
 
-def _jit(fn: Callable) -> Callable:
-    """``numba.njit`` with its on-disk cache, or without where none can be written (numba
-    refuses ``cache=True`` when no cache folder is writable: a read-only install compiles once
-    per process instead of failing)."""
-    try:
-        return numba.njit(cache=True)(fn)
-    except RuntimeError:
-        return numba.njit(cache=False)(fn)
-
-
 def _raise(status: int, what: str) -> None:
     if status < 0:
         raise MeshoptError(f"{what}: {_REASONS.get(status, f'status {status}')}")
@@ -68,7 +57,7 @@ def _raise(status: int, what: str) -> None:
 _GROUP_BITS = np.array([[0, 2, 4, 8], [0, 1, 2, 4], [1, 2, 4, 8]], dtype=np.int64)
 
 
-@_jit
+@jit
 def _unpack_group(src: np.ndarray, pos: int, end: int, bits: int, dst: np.ndarray,
                   dpos: int) -> int:
     """Decode the 16 byte deltas of one group at src[pos] into dst[dpos:dpos+16]; returns the
@@ -104,7 +93,7 @@ def _unpack_group(src: np.ndarray, pos: int, end: int, bits: int, dst: np.ndarra
     return extra
 
 
-@_jit
+@jit
 def _decode_block_bytes(src: np.ndarray, pos: int, end: int, n: int, stride: int,
                         version: int, buf: np.ndarray) -> int:
     """The `stride` byte planes of one block of `n` elements into buf[k * aligned + i]."""
@@ -144,7 +133,7 @@ def _decode_block_bytes(src: np.ndarray, pos: int, end: int, n: int, stride: int
     return pos
 
 
-@_jit
+@jit
 def _apply_deltas(buf: np.ndarray, n: int, stride: int, aligned: int, last: np.ndarray,
                   channels: np.ndarray, out: np.ndarray, out_pos: int) -> None:
     """Undo the byte, 16-bit or rotated-XOR deltas of one block, element by element."""
@@ -184,7 +173,7 @@ def _apply_deltas(buf: np.ndarray, n: int, stride: int, aligned: int, last: np.n
                     last[j + b] = (p >> (8 * b)) & 0xFF
 
 
-@_jit
+@jit
 def _decode_attributes(src: np.ndarray, count: int, stride: int, out: np.ndarray) -> int:
     size = src.shape[0]
     if size < 1 or (src[0] & 0xF0) != 0xA0:
@@ -230,7 +219,7 @@ def decode_attributes(data: bytes | memoryview | np.ndarray, count: int, stride:
 
 # --- mode 1: triangles --------------------------------------------------------------------------
 
-@_jit
+@jit
 def _varint(src: np.ndarray, pos: int, end: int) -> tuple[int, int]:
     """(value, next position) of an unsigned LEB128 of 1-5 bytes; position -1 when it runs out,
     -7 when longer than 5 bytes."""
@@ -251,14 +240,14 @@ def _varint(src: np.ndarray, pos: int, end: int) -> tuple[int, int]:
 _E_OFF, _V_OFF, _E_N, _V_N, _NEXT, _LAST, _POS = range(7)
 
 
-@_jit
+@jit
 def _push_vertex(st: np.ndarray, verts: np.ndarray, v: int) -> None:
     verts[st[_V_OFF]] = v
     st[_V_OFF] = (st[_V_OFF] + 1) & 15
     st[_V_N] = min(st[_V_N] + 1, 16)
 
 
-@_jit
+@jit
 def _push_edge(st: np.ndarray, edges: np.ndarray, a: int, b: int) -> None:
     edges[st[_E_OFF], 0] = a
     edges[st[_E_OFF], 1] = b
@@ -266,14 +255,14 @@ def _push_edge(st: np.ndarray, edges: np.ndarray, a: int, b: int) -> None:
     st[_E_N] = min(st[_E_N] + 1, 16)
 
 
-@_jit
+@jit
 def _new_vertex(st: np.ndarray) -> int:
     v = st[_NEXT]
     st[_NEXT] = (v + 1) & 0xFFFFFFFF
     return v
 
 
-@_jit
+@jit
 def _explicit_vertex(src: np.ndarray, end: int, st: np.ndarray) -> int:
     """An index coded as a zigzag delta from `last` (updates `last`); -1 when the data ends."""
     v, pos = _varint(src, st[_POS], end)
@@ -284,7 +273,7 @@ def _explicit_vertex(src: np.ndarray, end: int, st: np.ndarray) -> int:
     return st[_LAST]
 
 
-@_jit
+@jit
 def _edge_triangle(code: int, src: np.ndarray, end: int, st: np.ndarray, edges: np.ndarray,
                    verts: np.ndarray, tri: np.ndarray) -> int:
     """Codes 0xX0-0xXf (X < 15): a recent edge plus a new, recent, adjacent or coded vertex."""
@@ -315,7 +304,7 @@ def _edge_triangle(code: int, src: np.ndarray, end: int, st: np.ndarray, edges: 
     return 0
 
 
-@_jit
+@jit
 def _free_triangle(code: int, src: np.ndarray, end: int, aux: np.ndarray, st: np.ndarray,
                    edges: np.ndarray, verts: np.ndarray, tri: np.ndarray) -> int:
     """Codes 0xf0-0xff: three vertices, each new, recent or coded, through a code table byte."""
@@ -355,7 +344,7 @@ def _free_triangle(code: int, src: np.ndarray, end: int, aux: np.ndarray, st: np
     return 0
 
 
-@_jit
+@jit
 def _decode_triangles(src: np.ndarray, count: int, out: np.ndarray) -> int:
     size = src.shape[0]
     ntri = count // 3
@@ -404,7 +393,7 @@ def decode_triangles(data: bytes | memoryview | np.ndarray, count: int, stride: 
 
 # --- mode 2: indices ----------------------------------------------------------------------------
 
-@_jit
+@jit
 def _decode_indices(src: np.ndarray, count: int, out: np.ndarray) -> int:
     size = src.shape[0]
     if size < 1 or src[0] != 0xD1:

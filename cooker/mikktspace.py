@@ -73,11 +73,11 @@ in tests/test_tangent_oracle.py.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
-import numba
 import numpy as np
+
+from runtime.jit import jit
 
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 DEFAULT_ANGULAR_THRESHOLD_DEG = 180.0
@@ -95,19 +95,6 @@ _HASH_SHIFT = np.uint64(29)
 _RECENT_LOG2 = 14  # slots of the weld's table of recent vertices (128 KiB)
 _SMALL_SORT = 32  # edge lists up to this length are insertion-sorted in place
 _PW_BLOCK = 128  # numpy's pairwise-summation block (PW_BLOCKSIZE)
-
-
-def _jit(fn: Callable) -> Callable:
-    """``numba.njit`` with its on-disk cache, or without one where none can be written.
-
-    numba refuses ``cache=True`` at decoration (RuntimeError) when neither the folder beside
-    the source, ``NUMBA_CACHE_DIR`` nor the user's cache folder is writable: a read-only
-    install then compiles once per process instead of failing.
-    """
-    try:
-        return numba.njit(cache=True)(fn)
-    except RuntimeError:
-        return numba.njit(cache=False)(fn)
 
 
 @dataclass(frozen=True)
@@ -195,7 +182,7 @@ def _groups(root: np.ndarray, orient_t: np.ndarray, gwa_t: np.ndarray, deg: np.n
 # ---- Step 1: weld --------------------------------------------------------------------------
 
 
-@_jit
+@jit
 def _key(pb, nb, ub, i, k):
     """Word k of corner i's weld key: the bits of its k-th float (position, normal, uv), with
     -0.0 folded into +0.0."""
@@ -208,13 +195,13 @@ def _key(pb, nb, ub, i, k):
     return np.uint32(0) if b == _SIGN_BIT else b
 
 
-@_jit
+@jit
 def _mix(h, b):
     h = (h ^ np.uint64(b)) * _HASH_MUL
     return h ^ (h >> _HASH_SHIFT)
 
 
-@_jit
+@jit
 def _hash_key(pb, nb, ub, i):
     """(hash, has NaN) of corner i's weld key."""
     h = _HASH_SEED
@@ -226,7 +213,7 @@ def _hash_key(pb, nb, ub, i):
     return h, nan
 
 
-@_jit
+@jit
 def _hash_words(words):
     """The hash of a stored key (the same as `_hash_key` of the corner it came from)."""
     h = _HASH_SEED
@@ -235,7 +222,7 @@ def _hash_words(words):
     return h
 
 
-@_jit
+@jit
 def _same_key(vkey, u, pb, nb, ub, i):
     """Vertex u's stored key equals corner i's."""
     for k in range(8):
@@ -244,7 +231,7 @@ def _same_key(vkey, u, pb, nb, ub, i):
     return True
 
 
-@_jit
+@jit
 def _probe(table, log2, h):
     """First slot of hash h in a table of 2^log2 slots (its high bits are the best mixed)."""
     return np.int64(h >> np.uint64(64 - log2))
@@ -260,7 +247,7 @@ def _weld(p: np.ndarray, n: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return _weld_bits(p.view(np.uint32), n.view(np.uint32), uv.view(np.uint32))
 
 
-@_jit
+@jit
 def _lookup(table, mask, s, h, pb, nb, ub, vkey, i):
     """(vertex id of corner i's key or -1, the slot where the probe stopped), probing from
     slot s of a table of `_weld_bits`' layout."""
@@ -275,7 +262,7 @@ def _lookup(table, mask, s, h, pb, nb, ub, vkey, i):
     return -1, s
 
 
-@_jit
+@jit
 def _weld_bits(pb, nb, ub):
     """`_weld` on the floats' bits: an open-addressing table (linear probing) whose slots hold
     a vertex's hash in the high 32 bits and its id + 1 in the low 32 (0: empty), so a probe
@@ -331,7 +318,7 @@ def _weld_bits(pb, nb, ub):
     return ids
 
 
-@_jit
+@jit
 def _rehash(vkey, n_v, log2):
     """A table of 2^log2 slots holding vertices 0 .. n_v - 1 (hashes recomputed)."""
     table = np.zeros(1 << log2, np.uint64)
@@ -349,7 +336,7 @@ def _rehash(vkey, n_v, log2):
 # ---- Steps 2 and 3: per triangle -----------------------------------------------------------
 
 
-@_jit
+@jit
 def _degenerate(p):
     """(T,) bool: two corners of the triangle have equal positions (float compare)."""
     t_count = p.shape[0] // 3
@@ -362,7 +349,7 @@ def _degenerate(p):
     return deg
 
 
-@_jit
+@jit
 def _triangle_frames(p, uv, deg):
     """Step 3: (vOs (T, 3), vOt (T, 3), orient (T,), gwa (T,)) in the reference's float32
     arithmetic and operation order; gwa is False on degenerate triangles."""
@@ -405,7 +392,7 @@ def _triangle_frames(p, uv, deg):
 # ---- Step 4: neighbours --------------------------------------------------------------------
 
 
-@_jit
+@jit
 def _sort_small(keys, lo, hi):
     """Sort keys[lo:hi] ascending in place: insertion sort when short, numpy's otherwise."""
     if hi - lo > _SMALL_SORT:
@@ -420,7 +407,7 @@ def _sort_small(keys, lo, hi):
         keys[j + 1] = x
 
 
-@_jit
+@jit
 def _edge_lists(ids, deg):
     """Edge uses of non-degenerate triangles bucketed by their smaller vertex id.
 
@@ -449,7 +436,7 @@ def _edge_lists(ids, deg):
     return start, use
 
 
-@_jit
+@jit
 def _pair_edges(ids, deg):
     """Step 4 as links: (lu, lv) corner pairs of one welded vertex joined by a paired edge.
 
@@ -500,7 +487,7 @@ def _pair_edges(ids, deg):
 # ---- Step 5: groups ------------------------------------------------------------------------
 
 
-@_jit
+@jit
 def _find(parent, x):
     while parent[x] != x:
         parent[x] = parent[parent[x]]  # path halving
@@ -508,7 +495,7 @@ def _find(parent, x):
     return x
 
 
-@_jit
+@jit
 def _components(lu, lv, orient_t, gwa_t, deg):
     """(C,) int64: per corner of a non-degenerate, non-GWA triangle, the smallest corner of its
     component under links of equal orientation; -1 elsewhere (the reference's base groups)."""
@@ -611,7 +598,7 @@ def _replay_gwa_groups(comp: np.ndarray, n_comp: int, comp_orient: np.ndarray,
 # ---- Step 6: frames ------------------------------------------------------------------------
 
 
-@_jit
+@jit
 def _project(v0, v1, v2, n0, n1, n2, out, row):
     """Reference `vsub(v, vscale(vdot(n, v), n))` then normalize-if-nonzero, float32."""
     d = n0 * v0 + n1 * v1 + n2 * v2
@@ -626,7 +613,7 @@ def _project(v0, v1, v2, n0, n1, n2, out, row):
     out[row, 2] = r2
 
 
-@_jit
+@jit
 def _corner_terms(os_n, ot_n, p, n):
     """Step 6's per-corner inputs: the corner's triangle vOs and vOt projected onto the corner
     normal and normalized, (C, 3) each, and the cosine of the corner angle between its two
@@ -652,7 +639,7 @@ def _corner_terms(os_n, ot_n, p, n):
     return proj_os, proj_ot, cos
 
 
-@_jit
+@jit
 def _pairwise_block(a, lo, n):
     """numpy's pairwise sum of a[lo:lo + n] for n <= _PW_BLOCK: sequential below 8 terms,
     else 8 accumulators combined as a tree, then the remainder."""
@@ -676,7 +663,7 @@ def _pairwise_block(a, lo, n):
     return res
 
 
-@_jit
+@jit
 def _pairwise(a, lo, n):
     """Sum of a[lo:lo + n] in numpy's pairwise order, the order of ``np.add.reduceat``:
     above _PW_BLOCK terms, the sum of the halves split at a multiple of 8. The recursion runs
@@ -711,7 +698,7 @@ def _pairwise(a, lo, n):
     return vals[0]
 
 
-@_jit
+@jit
 def _normalize_sum(s0, s1, s2, tangent, row):
     """Reference normalize-if-nonzero of a float64 sum into tangent[row] (float32); the zero
     test is on the float32 value, as the reference accumulates in float32. True if nonzero."""
@@ -725,7 +712,7 @@ def _normalize_sum(s0, s1, s2, tangent, row):
     return nz
 
 
-@_jit
+@jit
 def _antipodal_free(field, members, lo, hi, ok):
     """True when no two members flagged `ok` can have a float32 cosine <= thr, for
     thr <= _ANTIPODAL_THR (the default 180 degree threshold has thr = -1).
@@ -753,7 +740,7 @@ def _antipodal_free(field, members, lo, hi, ok):
                 or (lo2 <= -_HALF and hi2 >= _HALF))
 
 
-@_jit
+@jit
 def _group_members(group):
     """Assigned corners grouped: (start (G + 1,), members) with members ascending per group."""
     c = group.size
@@ -776,7 +763,7 @@ def _group_members(group):
     return start, members
 
 
-@_jit
+@jit
 def _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent, valid):
     """Corners of one group with a member outside their angular sub-group: each gets the
     group's sum (sums[0]) minus the excluded members' terms, added in corner order. Pairs of
@@ -811,7 +798,7 @@ def _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent, va
     return split
 
 
-@_jit
+@jit
 def _accumulate(group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, bounded):
     """Step 6 per group: (tangent (C, 3), valid, orient, groups, corners split).
 
@@ -874,7 +861,7 @@ def _accumulate(group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, bounde
     return tangent, valid, orient, n_groups, split
 
 
-@_jit
+@jit
 def _copy_degenerate(ids, deg, tangent, orient, valid):
     """Corners of degenerate triangles take the frame of the first non-degenerate corner with
     the same vertex id, or the reference's default (1, 0, 0), orient False, invalid."""

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from cooker import mikktspace as mk
+from runtime.jit import jit
 from tests.support import mikktspace_c
 from tests.support.meshes import plane_grid
 from tests.support.paths import REPO_ROOT
@@ -281,7 +282,7 @@ def test_jit_without_a_cache_location_still_compiles():
     # A function with no source file has no cache location, as a read-only install has none.
     ns: dict = {}
     exec("def add_one(x):\n    return x + 1\n", ns)  # noqa: S102
-    assert mk._jit(ns["add_one"])(41) == 42
+    assert jit(ns["add_one"])(41) == 42
 
 
 def test_cli_start_up_does_not_load_numba():
