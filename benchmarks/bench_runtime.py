@@ -104,18 +104,69 @@ def _load_and_trace(device: Any, scene: Any, rays: tuple[np.ndarray, np.ndarray]
 
 
 def _upload_modes(device: Any, scenes: dict[str, Any]) -> dict:
-    """The checked host copy alone, by source and thread count (loads without tracing)."""
+    """The checked upload alone, by source, thread count and mode (loads without tracing):
+    "mapped" writes the device's buffers through a mapping, "dma" checks chunks in pinned
+    slots and copies them with copy commands."""
     out = {}
     for name, scene in scenes.items():
         for threads in (1, 0):
-            gpu = device.load(scene, upload_threads=threads)
-            st = gpu.stats
-            out[f"{name}_{st['upload_threads']}t"] = {
-                "upload_gib_per_s": st["upload_gib_per_s"],
-                "upload_copy_s": st["times"]["upload_copy_s"],
-                "upload_wait_s": st["times"]["upload_wait_s"],
-                "total_s": st["times"]["total_s"]}
-            gpu.close()
+            for mode in ("mapped", "dma"):
+                gpu = device.load(scene, upload_threads=threads, upload=mode)
+                st = gpu.stats
+                out[f"{name}_{st['upload_threads']}t_{mode}"] = {
+                    "upload_gib_per_s": st["upload_gib_per_s"],
+                    "upload_copy_s": st["times"]["upload_copy_s"],
+                    "upload_wait_s": st["times"]["upload_wait_s"],
+                    "upload_tail_s": st["times"]["upload_staging_s"],
+                    "slot_wait_s": st["upload_slot_wait_s"],
+                    "total_s": st["times"]["total_s"]}
+                gpu.close()
+    return out
+
+
+def _raw_dma_s(device: Any, nbytes: int, repeat: int = 3) -> float:
+    """Best of `repeat` single copy commands of `nbytes` from pinned host memory into a
+    device-local buffer, submit to fence: the bus's own time for a load's upload bytes."""
+    from runtime import upload, vk
+
+    stage = device.create_buffer(nbytes, vk.VK_BUFFER_USAGE_TRANSFER_SRC_BIT, host="pinned",
+                                 device_address=False)
+    dst = device.create_buffer(nbytes, vk.VK_BUFFER_USAGE_TRANSFER_DST_BIT, host="none",
+                               device_address=False)
+    try:
+        stage.view()[:] = 1  # touched, as a file's bytes read into it would be
+        return min(upload.copy_staged(device, [(stage, dst)]) for _ in range(repeat))
+    finally:
+        device.destroy_buffer(stage)
+        device.destroy_buffer(dst)
+
+
+def _scale(device: Any, tmp: Path, triangles: int) -> dict:
+    """A scene of `triangles` in 512 grid patches under the default scratch budget: how many
+    batches, the scratch peak, BLAS bytes before and after compaction, per-phase times."""
+    import runtime
+    from runtime.container import write_scene
+
+    groups = 512
+    n = max(1, int(np.sqrt(triangles / groups / 2)))
+    path = tmp / "scale.hscene"
+    t0 = time.perf_counter()
+    write_scene(path, _terrain_tables(groups, n), flags=0, input_hash=bytes(32))
+    write_s = time.perf_counter() - t0
+    scene = runtime.open(path, verify_checksums=False)
+    gpu = device.load(scene)
+    st = gpu.stats
+    out = {"triangles": st["triangles"], "file_bytes": path.stat().st_size, "write_s": write_s,
+           "batches": st["batches"], "scratch_peak_bytes": st["scratch_peak_bytes"],
+           "blas_bytes_uncompacted": st["blas_bytes_uncompacted"],
+           "blas_bytes": st["blas_bytes"], "compaction_saved_bytes":
+           st["compaction_saved_bytes"], "upload_mode": st["upload_mode"],
+           "blas_mtris_per_s": st["triangles"] / max(st["times"]["blas_build_s"], 1e-9) / 1e6,
+           "times": st["times"]}
+    gpu.close()
+    scene.close()
+    path.unlink()
+    device.release_transient()
     return out
 
 
@@ -165,21 +216,35 @@ def run(out_dir: Path, quick: bool) -> dict:
         result["batched_8mib_scratch"] = {"batches": small["stats"]["batches"],
                                           "blas_mtris_per_s": small["blas_mtris_per_s"]}
 
+        main_stats = result["variants"]["default"]["stats"]
+        result["raw_dma_s"] = _raw_dma_s(device, main_stats["vertex_bytes"]
+                                         + main_stats["index_bytes"])
+
         inst_path = Path(tmp) / "instances.hscene"
         write_scene(inst_path, _instanced_tables(instances), flags=0, input_hash=bytes(32))
         inst_scene = runtime.open(inst_path, verify_checksums=False)
-        gpu = device.load(inst_scene)
-        t = gpu.stats["times"]
+        loads = []
+        for _ in range(3):  # best of three: a shared machine's noise is upward
+            gpu = device.load(inst_scene)
+            loads.append(gpu.stats)
+            gpu.close()
+        best = min(loads, key=lambda st: st["times"]["total_s"])
+        t = best["times"]
         result["tlas"] = {"instances": instances, "build_s": t["tlas_build_s"],
                           "host_patch_upload_s": t["instances_s"],
+                          "table_copy_s": t["instances_copy_s"],
+                          "tables_read_and_checked_s": t["validate_s"],
+                          "load_total_s": t["total_s"],
                           "minstances_per_s": instances / max(t["tlas_build_s"], 1e-9) / 1e6,
-                          "bytes": gpu.stats["tlas_bytes"]}
-        gpu.close()
+                          "bytes": best["tlas_bytes"], "upload_mode": best["upload_mode"]}
         terrain.close()
         inst_scene.close()
+        if not quick and not device.info.is_lavapipe:
+            result["scale_64m"] = _scale(device, Path(tmp), 64 << 20)
     device.close()
     main = result["variants"]["default"]
     forced = result["variants"]["compacted"]
+    dma_plus_build = result["raw_dma_s"] + main["stats"]["times"]["raw_build_s"]
     result["headline"] = {
         "device": result["device"],
         "triangles": main["stats"]["triangles"],
@@ -188,6 +253,12 @@ def run(out_dir: Path, quick: bool) -> dict:
         "tlas_minstances_per_s": result["tlas"]["minstances_per_s"],
         "trace_mrays_per_s": main["trace_mrays_per_s"],
         "load_over_raw_build": main["load_over_raw_build"],
+        "upload_mode": main["stats"]["upload_mode"],
+        "raw_dma_ms": result["raw_dma_s"] * 1e3,
+        "raw_dma_gib_per_s": (main["stats"]["vertex_bytes"] + main["stats"]["index_bytes"])
+        / max(result["raw_dma_s"], 1e-9) / 2**30,
+        "load_over_dma_plus_build": main["stats"]["times"]["total_s"] / dma_plus_build,
+        "tlas_1m_load_ms": result["tlas"]["load_total_s"] * 1e3,
         "load_over_raw_build_cold": result["variants"]["default_cold"]["load_over_raw_build"],
         "load_over_raw_build_checksums":
             result["variants"]["checksums"]["load_over_raw_build"],

@@ -50,14 +50,16 @@ from . import vk
 from .checks import SceneCode, SceneFormatError
 from .resources import Buffer, GpuScene
 from .scene import Scene
+from .staging import StagingRing
 from .upload import (
-    INPUT_USAGE,
     Source,
     Tables,
     Uploader,
     finish_inputs,
+    finish_tlas_table,
     read_tables,
     start_inputs,
+    tlas_table_memory,
     upload_table,
 )
 
@@ -71,6 +73,7 @@ STORAGE_USAGE = (vk.VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR
                  | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT)
 SCRATCH_USAGE = vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT
 COMPACTED_SIZE_QUERY = vk.VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR
+UPLOAD_MODES = ("auto", "dma", "mapped")
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,16 @@ class BuildOptions:
     that frees under 3% is pure cost); values above 1 always copy."""
     upload_threads: int = 0
     """Worker threads for the host copies; 0 picks min(8, CPU count)."""
+    upload: str = "auto"
+    """How vertex and index bytes reach the device: "dma" (worker threads check each chunk in
+    a pinned host slot, a copy command moves it into device-local memory while the next chunk
+    is read: `runtime.staging`), "mapped" (the host writes the device's buffers through a
+    mapping, through a bounce buffer where that memory is write-combined), or "auto": "dma"
+    where device-local memory is apart from host memory (a discrete GPU), else "mapped"."""
+
+    def __post_init__(self) -> None:
+        if self.upload not in UPLOAD_MODES:
+            raise ValueError(f"upload={self.upload!r}: expected one of {', '.join(UPLOAD_MODES)}")
 
 
 # --- Vulkan structs as numpy records ----------------------------------------------------------
@@ -277,11 +290,13 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
     owned = Owned()
     uploader = Uploader(options.upload_threads)
     source = Source(scene)
+    ring = _ring(device, options)
+    waited0 = ring.waited_s() if ring is not None else 0.0
     try:
-        tables = read_tables(source, uploader)
+        tables = read_tables(source, uploader, tlas_table_memory(device, owned.buffers))
         check_limits(tables, device.info)
         times = {"validate_s": time.perf_counter() - t_start}
-        facts = _run_phases(device, tables, options, owned, uploader, source, times)
+        facts = _run_phases(device, tables, options, owned, uploader, source, times, ring)
     except BaseException:
         uploader.close()
         owned.release(device)
@@ -289,10 +304,14 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
     finally:
         uploader.close()
         source.close()
+    device.destroy_buffer(owned.buffers.pop("staging_instances", None))
     times["total_s"] = time.perf_counter() - t_start
     times["raw_build_s"] = times["blas_build_s"] + times["tlas_build_s"]
     facts.update(checksums=source.checksums, upload_source=source.kind,
-                 upload_threads=uploader.threads, upload_bounced_steps=uploader.bounced)
+                 upload_threads=uploader.threads, upload_bounced_steps=uploader.bounced,
+                 upload_mode="dma" if ring is not None else "mapped",
+                 upload_slot_wait_s=(ring.waited_s() - waited0) if ring is not None else 0.0,
+                 pinned_bytes=ring.pinned_bytes if ring is not None else 0)
     stats = _stats(device, tables, options, facts, counters0, times)
     return GpuScene(device=device, tlas=owned.tlas, tlas_address=facts["tlas_address"],
                     blas=owned.blas, buffers=owned.buffers,
@@ -301,13 +320,20 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
                     max_sbt_offset=facts["max_sbt_offset"], stats=stats)
 
 
+def _ring(device: Device, options: BuildOptions) -> StagingRing | None:
+    """The staging ring a "dma" upload copies through, or None for a mapped upload."""
+    dma = options.upload == "dma" or (options.upload == "auto" and device.has_separate_memory)
+    return device.staging_ring() if dma else None
+
+
 def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Owned,
-                uploader: Uploader, source: Source, times: dict[str, float]) -> dict[str, Any]:
+                uploader: Uploader, source: Source, times: dict[str, float],
+                ring: StagingRing | None) -> dict[str, Any]:
     """The phases in order, the checked upload overlapping phases 1 and 2's host setup."""
     buffers = owned.buffers
     instances = tables.tlas_instances
     t = time.perf_counter()
-    staged, upload_bytes = start_inputs(device, tables, source, uploader, buffers)
+    staged, upload_bytes = start_inputs(device, tables, source, uploader, buffers, ring)
     times["upload_issue_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -319,7 +345,7 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
 
     t = time.perf_counter()
     times["upload_copy_s"], times["upload_wait_s"], times["upload_staging_s"] = \
-        finish_inputs(device, uploader, source, staged, buffers)
+        finish_inputs(device, uploader, source, staged, buffers, ring)
     times["upload_s"] = times["upload_issue_s"] + time.perf_counter() - t
 
     t = time.perf_counter()
@@ -340,8 +366,8 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
     times["geometry_info_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    buffers["instances"], max_sbt = write_tlas_instances(device, tables, instances,
-                                                         blas_address, uploader)
+    max_sbt, times["instances_copy_s"] = write_tlas_instances(device, tables, instances,
+                                                              blas_address, buffers)
     times["instances_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -608,27 +634,30 @@ def write_geometry_info(device: Device, tables: Tables, inputs: BlasInputs) -> B
 
 
 def write_tlas_instances(device: Device, tables: Tables, instances: np.ndarray,
-                         blas_address: np.ndarray, uploader: Uploader) -> tuple[Buffer, int]:
+                         blas_address: np.ndarray, buffers: dict[str, Buffer]
+                         ) -> tuple[int, float]:
     """Phase 4: the TLAS instance table on the device, each group id replaced by its BLAS's
     address (the field `fmt.TLAS_INSTANCE_DTYPE` keeps where Vulkan reads it).
 
-    Needs: `instances`, the load's checked private copy of the table, and the device address
-    of each group's BLAS. Returns the buffer and the largest SBT record offset an instance
-    selects (the trace pipeline sizes its hit region from it).
+    Needs: `instances`, the load's checked copy of the table, read where `tlas_table_memory`
+    put it (the ``instances`` buffer itself, or its pinned staging buffer), and the device
+    address of each group's BLAS. The table is patched there in one vectorized pass, as the
+    file stores it otherwise (its records are `VkAccelerationStructureInstanceKHR`), then
+    copied to the device where it was staged. Returns the largest SBT record offset an
+    instance selects (the trace pipeline sizes its hit region from it) and the copy's seconds.
     """
     n = len(instances)
     words = instances.view(np.uint64).reshape(n, fmt.TLAS_INSTANCE_DTYPE.itemsize // 8)
     col = fmt.TLAS_INSTANCE_DTYPE.fields["group_id"][1] // 8
-    gid = instances["group_id"].astype(np.int64)
+    gid = instances["group_id"].astype(np.intp)
     if n and gid.max() >= len(blas_address):  # checked in `read_tables`; kept as a guard
         raise _fail(tables, "a TLAS instance names a group that does not exist")
-    words[:, col] = blas_address[gid]
-    buf = upload_table(device, instances, INPUT_USAGE, uploader)
     # The SBT offset field alone: `fmt.unpack_tlas_words` splits all four fields, which cost
     # 1.6 ms per 100k instances here against 0.1 ms for this one masked maximum.
     sbt = instances["sbt_offset_flags"] & np.uint32(fmt.MAX_SBT_OFFSET)
     max_sbt = int(sbt.max()) if n else 0
-    return buf, max_sbt
+    words[:, col] = blas_address[gid]
+    return max_sbt, finish_tlas_table(device, buffers)
 
 
 def build_tlas(device: Device, tlas: TlasInputs, scratch_base: int,
@@ -704,6 +733,9 @@ def _stats(device: Device, tables: Tables, options: BuildOptions, facts: dict[st
         "upload_bounced_steps": facts["upload_bounced_steps"],
         "upload_gib_per_s": facts["upload_bytes"] / copy_s / 2**30 if copy_s > 0 else None,
         "staged_upload": facts["staged"],
+        "upload_mode": facts["upload_mode"],
+        "upload_slot_wait_s": facts["upload_slot_wait_s"],
+        "pinned_bytes": facts["pinned_bytes"],
         "alloc_s": c1["alloc_s"] - counters0["alloc_s"],
         "allocs": int(c1["allocs"] - counters0["allocs"]),
         "free_s": c1["free_s"] - counters0["free_s"],
@@ -717,6 +749,8 @@ def _stats(device: Device, tables: Tables, options: BuildOptions, facts: dict[st
         "blas_scratch_bytes": plan.batch_scratch,
         "tlas_bytes": plan.tlas.size,
         "tlas_scratch_bytes": plan.tlas.scratch,
+        "scratch_peak_bytes": max(plan.batch_scratch, plan.tlas.scratch),
+        "compaction_saved_bytes": int(plan.storage_offsets[-1]) - compaction.bytes,
         "times": times,
     }
 

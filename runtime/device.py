@@ -26,6 +26,7 @@ Invariants:
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from typing import Any
 from . import accel, rt_pipeline, vk
 from .resources import Buffer, GpuScene
 from .scene import Scene
+from .staging import StagingRing
 
 ENV_DEVICE = "HIMALAYA_DEVICE"
 ENV_VALIDATION = "HIMALAYA_VALIDATION"
@@ -114,6 +116,10 @@ class Device:
         """Cumulative buffer allocation / free wall time and counts: a load's stats report its
         share, because on NVIDIA allocating hundreds of MiB costs as much as a BLAS build."""
         self._transient: dict[str, tuple[int, Buffer]] = {}
+        self._ring: StagingRing | None = None
+        self.queue_lock = threading.Lock()
+        """Held around every vkQueueSubmit: upload workers submit their copies on this queue
+        while the loading thread submits its builds (a queue is externally synchronized)."""
         t0 = time.perf_counter()
         self._create_instance(validation)
         self.timings["instance_s"] = time.perf_counter() - t0
@@ -299,6 +305,23 @@ class Device:
         return any(props & vk.VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT
                    for props, _ in self._memory_types)
 
+    @property
+    def has_separate_memory(self) -> bool:
+        """Device-local memory apart from host memory (a discrete GPU): uploads then go by
+        copy commands out of pinned host memory (`runtime.staging`). False on lavapipe and on
+        integrated GPUs, where every memory type is host memory the host writes directly."""
+        dl = vk.VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT
+        hv = vk.VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT
+        types = [props for props, _ in self._memory_types]
+        return any(p & dl for p in types) and any(p & hv and not p & dl for p in types)
+
+    def staging_ring(self) -> StagingRing:
+        """The pinned staging slots uploads copy through, kept between loads (pinning host
+        memory costs about as much as the copies it serves); freed by `release_transient`."""
+        if self._ring is None:
+            self._ring = StagingRing(self)
+        return self._ring
+
     # --- memory -----------------------------------------------------------------------------
     def create_buffer(self, size: int, usage: int, *, host: str = "none",
                       device_address: bool = True) -> Buffer:
@@ -306,7 +329,9 @@ class Device:
 
         `host`: "none" (device-local if possible), "write" (mapped; device-local when the device
         can map it, for inputs the GPU reads many times), "read" (mapped, host-cached preferred,
-        for results) or "staging" (mapped host memory).
+        for results), "staging" (mapped host memory) or "pinned" (mapped host memory, not
+        device-local, host-cached preferred: what the host fills, checks in place, and copy
+        commands read).
         """
         t_alloc = time.perf_counter()
         size = max(int(size), 16)
@@ -379,8 +404,11 @@ class Device:
         return self._transient.pop(role)[1]
 
     def release_transient(self) -> None:
-        """Free every pooled buffer (the next load allocates afresh)."""
+        """Free every pooled buffer and the staging ring (the next load allocates afresh)."""
         vk.lib.vkDeviceWaitIdle(self.device)
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
         for _, buf in self._transient.values():
             self.destroy_buffer(buf)
         self._transient.clear()
@@ -395,6 +423,7 @@ class Device:
             "write": [(dl | hv, 0), (hv, 0)],
             "read": [(hv | hc, dl), (hv | hc, 0), (hv, 0)],
             "staging": [(hv, dl), (hv, 0)],
+            "pinned": [(hv | hc, dl), (hv, dl), (hv | hc, 0), (hv, 0)],
         }[host]
         for required, avoided in prefs:
             for i, (props, heap_size) in enumerate(self._memory_types):
@@ -433,7 +462,8 @@ class Device:
         submit = vk.new("VkSubmitInfo", keep, sType=vk.VK_STRUCTURE_TYPE_SUBMIT_INFO,
                         commandBufferCount=1, pCommandBuffers=cmds)
         t0 = time.perf_counter()
-        vk.check(vk.lib.vkQueueSubmit(self.queue, 1, submit, self.fence), "vkQueueSubmit")
+        with self.queue_lock:
+            vk.check(vk.lib.vkQueueSubmit(self.queue, 1, submit, self.fence), "vkQueueSubmit")
         vk.check(vk.lib.vkWaitForFences(self.device, 1, fences, 1, 2**63 - 1), "vkWaitForFences")
         elapsed = time.perf_counter() - t0
         vk.check(vk.lib.vkResetFences(self.device, 1, fences), "vkResetFences")

@@ -60,6 +60,7 @@ from .checks import (
     check_vertex_span,
 )
 from .resources import Buffer
+from .staging import DmaTarget, StagingRing
 
 if TYPE_CHECKING:
     from .device import Device
@@ -198,16 +199,26 @@ class Source:
         return file_section(kind) if callable(file_section) else None
 
 
-def read_tables(source: Source, uploader: Uploader) -> Tables:
+def read_tables(source: Source, uploader: Uploader,
+                host_table: Callable[[int], np.ndarray] | None = None) -> Tables:
     """The tables a build or a shader follows, read into private arrays (the TLAS instances,
     which may be tens of MiB, on the workers) and checked there: `check_tables` with
     ``elements=False`` (vertices and indices are checked as they are copied), then the CRCs.
+
+    `host_table(nbytes)`, where given, is the private host memory (a uint8 array) the TLAS
+    instances are read into: a buffer that the device copies from or reads itself
+    (`tlas_table_memory`), so the table is checked, patched and uploaded where it landed.
 
     The instance table (culling's, never a GPU's) is not read: `runtime.open` checked it.
     """
     arrays: dict[fmt.SectionKind, np.ndarray] = {}
     for kind in TABLE_SECTIONS:
-        arr = np.empty(source.count(kind), fmt.SECTION_DTYPES[kind])
+        dtype = fmt.SECTION_DTYPES[kind]
+        count = source.count(kind)
+        if kind == K.TLAS_INSTANCES and host_table is not None:
+            arr = host_table(count * dtype.itemsize).view(dtype)
+        else:
+            arr = np.empty(count, dtype)
         source.queue(uploader, "tables", kind, arr.view(np.uint8), None, True)
         arrays[kind] = arr
     crcs = uploader.wait("tables").crcs
@@ -266,11 +277,18 @@ class Uploader:
         """Steps that went through a bounce buffer (destination not host-cached, or the
         kernel refused to read into it)."""
         self._lock = threading.Lock()
+        self._rings: set[StagingRing] = set()
 
-    def transfer(self, group: str, kind: fmt.SectionKind, read: Reader, dst: np.ndarray,
-                 check: Check | None, direct: bool, itemsize: int, *, crc: bool) -> None:
-        """Queue `dst` (uint8) filled by `read`, in tasks of whole elements of `itemsize`."""
-        step = max(itemsize, STEP - STEP % itemsize)
+    def transfer(self, group: str, kind: fmt.SectionKind, read: Reader,
+                 dst: np.ndarray | DmaTarget, check: Check | None, direct: bool, itemsize: int,
+                 *, crc: bool) -> None:
+        """Queue `dst` (a uint8 array, or a device buffer's range filled by copies out of
+        pinned slots) filled by `read`, in tasks of whole elements of `itemsize`."""
+        most = STEP
+        if isinstance(dst, DmaTarget):
+            self._rings.add(dst.ring)
+            most = min(STEP, dst.ring.slot_bytes)  # a step fills at most one slot
+        step = max(itemsize, most - most % itemsize)
         span = step * max(1, UPLOAD_CHUNK // step)
         tasks = self._tasks.setdefault(group, [])
         for a in range(0, len(dst), span):
@@ -295,11 +313,18 @@ class Uploader:
         return GroupResult(span_s=span, crcs=crcs)
 
     def close(self) -> None:
-        """Cancel what has not started, wait for what has: nothing writes into freed memory."""
+        """Cancel what has not started, wait for what has and for the copies they submitted:
+        nothing writes into freed memory."""
         self._pool.shutdown(wait=True, cancel_futures=True)
+        for ring in self._rings:
+            ring.drain()
+        self._rings.clear()
 
-    def _run(self, read: Reader, dst: np.ndarray, at: int, step: int, check: Check | None,
-             direct: bool, want_crc: bool) -> tuple[float, float, int | None, int]:
+    def _run(self, read: Reader, dst: np.ndarray | DmaTarget, at: int, step: int,
+             check: Check | None, direct: bool, want_crc: bool
+             ) -> tuple[float, float, int | None, int]:
+        if isinstance(dst, DmaTarget):
+            return self._run_dma(read, dst, at, step, check, want_crc)
         t0 = time.perf_counter()
         crc = 0
         bounce = _bounce(step) if not direct else None
@@ -325,6 +350,34 @@ class Uploader:
                 crc = zlib.crc32(chunk, crc)
             if chunk is not target:
                 np.copyto(target, chunk)
+        return t0, time.perf_counter(), crc if want_crc else None, len(dst)
+
+    def _run_dma(self, read: Reader, dst: DmaTarget, at: int, step: int, check: Check | None,
+                 want_crc: bool) -> tuple[float, float, int | None, int]:
+        """A task of a DMA upload: steps read into a lane's pinned slots, checked and CRC'd
+        there, each full slot submitted as one copy into `dst` (`runtime.staging`)."""
+        t0 = time.perf_counter()
+        crc = 0
+        lane = dst.ring.take()
+        try:
+            per_slot = max(1, lane.slot_bytes // step) * step
+            for s0 in range(0, len(dst), per_slot):
+                s1 = min(s0 + per_slot, len(dst))
+                slot = lane.acquire()
+                for a in range(s0, s1, step):
+                    b = min(a + step, s1)
+                    chunk = slot.view[a - s0:b - s0]
+                    try:
+                        read(chunk, at + a)
+                    except _ReadRefused as exc:  # pinned memory is private: a real I/O error
+                        raise exc.error from None
+                    if check is not None:
+                        check(chunk, at + a)  # before the copy that takes it to the device
+                    if want_crc:
+                        crc = zlib.crc32(chunk, crc)
+                lane.submit(slot, s1 - s0, dst.buffer, dst.offset + s0)
+        finally:
+            dst.ring.give(lane)
         return t0, time.perf_counter(), crc if want_crc else None, len(dst)
 
 
@@ -432,10 +485,15 @@ def crc32_combine(crc1: int, crc2: int, len2: int) -> int:
 # --- device buffers ---------------------------------------------------------------------------
 
 def start_inputs(device: Device, tables: Tables, source: Source, uploader: Uploader,
-                 buffers: dict[str, Buffer]) -> tuple[list[tuple[Buffer, Buffer]], int]:
-    """Create the ``vertices`` and ``indices`` buffers (and their staging buffers, named
-    ``staging_*``) in `buffers` and queue their checked copies on the workers as group
-    "inputs".
+                 buffers: dict[str, Buffer], ring: StagingRing | None = None
+                 ) -> tuple[list[tuple[Buffer, Buffer]], int]:
+    """Create the ``vertices`` and ``indices`` buffers in `buffers` and queue their checked
+    copies on the workers as group "inputs".
+
+    With `ring` (a discrete GPU), the buffers are device-local and each worker's checked chunks
+    reach them by copy commands out of the ring's pinned slots. Without, the host writes them
+    through a mapping (or fills staging buffers, named ``staging_*``, copied in one submission
+    by `finish_inputs`).
 
     The buffers' addresses are valid on return, their contents only after `finish_inputs`.
     Returns the (staging, destination) pairs and the bytes queued.
@@ -447,7 +505,15 @@ def start_inputs(device: Device, tables: Tables, source: Source, uploader: Uploa
             ("vertices", K.VERTICES, tables.vertex_count, vk.VK_BUFFER_USAGE_VERTEX_BUFFER_BIT),
             ("indices", K.INDICES, tables.index_count, vk.VK_BUFFER_USAGE_INDEX_BUFFER_BIT)):
         nbytes = count * fmt.SECTION_DTYPES[kind].itemsize
-        buf, stage = input_buffer(device, nbytes, INPUT_USAGE | extra)
+        usage = INPUT_USAGE | extra
+        if ring is not None:
+            buf = buffers[name] = device.create_buffer(
+                nbytes, usage | vk.VK_BUFFER_USAGE_TRANSFER_DST_BIT, host="none")
+            source.queue(uploader, "inputs", kind, DmaTarget(ring, buf, 0, nbytes),
+                         checks[kind], True)
+            nbytes_total += nbytes
+            continue
+        buf, stage = input_buffer(device, nbytes, usage)
         buffers[name] = buf
         if stage is not None:
             buffers["staging_" + name] = stage
@@ -460,12 +526,14 @@ def start_inputs(device: Device, tables: Tables, source: Source, uploader: Uploa
 
 
 def finish_inputs(device: Device, uploader: Uploader, source: Source,
-                  staged: list[tuple[Buffer, Buffer]], buffers: dict[str, Buffer]
-                  ) -> tuple[float, float, float]:
+                  staged: list[tuple[Buffer, Buffer]], buffers: dict[str, Buffer],
+                  ring: StagingRing | None = None) -> tuple[float, float, float]:
     """Wait for group "inputs", verify their CRCs and that the file did not change, then run
-    the staging copies and free the staging buffers.
+    the staging copies and free the staging buffers; with `ring`, wait for the copies still in
+    flight instead.
 
-    Returns (the copy's own span, the wall time waited for it, the staging submission's time).
+    Returns (the copy's own span, the wall time waited for it, the staging submission's or the
+    copies' tail time).
     """
     t = time.perf_counter()
     result = uploader.wait("inputs")
@@ -473,29 +541,59 @@ def finish_inputs(device: Device, uploader: Uploader, source: Source,
     for kind in (K.VERTICES, K.INDICES):
         source.verify(kind, result.crcs.get(kind))
     source.check_unchanged()
+    if ring is not None:
+        return result.span_s, wait_s, ring.drain()
     staging_s = copy_staged(device, staged)
     for name in ("vertices", "indices"):
         device.destroy_buffer(buffers.pop("staging_" + name, None))
     return result.span_s, wait_s, staging_s
 
 
-def upload_table(device: Device, data: np.ndarray, usage: int,
-                 uploader: Uploader | None = None) -> Buffer:
-    """One buffer holding `data` (a private host array: nothing to check): one memmove into
-    mapped memory, or with `uploader` a copy on its workers (a table of tens of MiB, as a
-    million TLAS instances are); through a staging copy where the device needs one. On failure
-    nothing it created is left."""
+def tlas_table_memory(device: Device, buffers: dict[str, Buffer]
+                      ) -> Callable[[int], np.ndarray]:
+    """The `read_tables` hook that puts the TLAS instance table in host memory the upload
+    needs no further host copy from: the ``instances`` buffer itself where the host reads and
+    writes it at cache speed (lavapipe), else a pinned ``staging_instances`` buffer that one
+    copy command moves into a device-local ``instances`` buffer (`finish_tlas_table`).
+
+    Why: the table is patched in place (group ids to BLAS addresses, one vectorized pass), and
+    a million instances are 64 MiB: a private array and then a copy into the device's buffer
+    cost two host passes where one does."""
+    usage = INPUT_USAGE | vk.VK_BUFFER_USAGE_TRANSFER_DST_BIT
+
+    def allocate(nbytes: int) -> np.ndarray:
+        if not device.has_separate_memory:
+            buf = buffers["instances"] = device.create_buffer(nbytes, usage, host="write")
+            if buf.host_cached:
+                return buf.view()[:nbytes]
+        else:
+            buf = buffers["instances"] = device.create_buffer(nbytes, usage, host="none")
+        stage = buffers["staging_instances"] = device.create_buffer(
+            nbytes, vk.VK_BUFFER_USAGE_TRANSFER_SRC_BIT, host="pinned", device_address=False)
+        return stage.view()[:nbytes]
+
+    return allocate
+
+
+def finish_tlas_table(device: Device, buffers: dict[str, Buffer]) -> float:
+    """Copy the patched TLAS table from its pinned staging buffer, where it has one, into the
+    ``instances`` buffer; returns the submission's seconds. The staging buffer is freed by the
+    load when it ends (the load's table view points into it until then)."""
+    stage = buffers.get("staging_instances")
+    if stage is None:
+        return 0.0
+    return copy_staged(device, [(stage, buffers["instances"])])
+
+
+def upload_table(device: Device, data: np.ndarray, usage: int) -> Buffer:
+    """One buffer holding `data` (a small private host array: nothing to check): one memmove
+    into mapped memory, through a staging copy where the device needs one. On failure nothing
+    it created is left."""
     nbytes = int(data.nbytes)
     src = np.ascontiguousarray(data).reshape(-1).view(np.uint8)
     buf, stage = input_buffer(device, nbytes, usage)
     try:
-        target = stage or buf
-        if uploader is None:
-            target.write(0, src, nbytes)
-        else:
-            uploader.transfer("table", K.TLAS_INSTANCES, _array_reader(src),
-                              target.view()[:nbytes], None, True, 1, crc=False)
-            uploader.wait("table")
+        (stage or buf).write(0, src, nbytes)
         if stage is not None:
             copy_staged(device, [(stage, buf)])
     except BaseException:

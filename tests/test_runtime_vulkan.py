@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import runtime
-from runtime import accel, upload
+from runtime import accel, staging, upload
 from runtime import format as fmt
 from runtime import synthetic as syn
 from runtime.checks import SceneCode
@@ -366,6 +366,95 @@ def test_bad_index_is_rejected_before_any_build(device: Device, tmp_path: Path) 
     fake.indices, fake.tlas_instances = scene.indices, bad_tlas
     with pytest.raises(runtime.SceneFormatError, match="group"):
         device.load(fake)
+
+
+# --- DMA uploads: checked in pinned slots, moved by copy commands ----------------------------
+
+def _small_slots(device: Device, monkeypatch: pytest.MonkeyPatch, nbytes: int) -> None:
+    """A fresh staging ring of `nbytes` slots: a small scene then spans many slots per task,
+    and a task waits for its slots' copies."""
+    device.release_transient()
+    monkeypatch.setattr(staging, "SLOT_BYTES", nbytes)
+
+
+def test_dma_upload_traces_like_the_mapped_upload(device: Device, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """Forced on lavapipe, the discrete GPU's path (chunks read into pinned slots, checked and
+    CRC'd there, copied into device-local buffers by copy commands; the TLAS table patched in a
+    pinned buffer and copied) gives the mapped upload's hits bit for bit, from the file with
+    its CRCs verified and from replaced arrays, and reuses its pinned slots on the next load."""
+    _small_slots(device, monkeypatch, 64 << 10)
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "dma", tables)
+    mapped = device.load(scene, upload="mapped")
+    o, d, ref = _trace_mixed(mapped, scene)
+    dma = device.load(scene, upload="dma")
+    st = dma.stats
+    assert st["upload_mode"] == "dma" and mapped.stats["upload_mode"] == "mapped"
+    assert st["checksums"] == "verified" and st["upload_source"] == "file"
+    pinned = st["pinned_bytes"]
+    assert pinned > 0
+    r = dma.trace(o, d)
+    for field in ("hit", "t", "primitive", "geometry", "instance"):
+        assert np.array_equal(r[field], ref[field]), field
+    copied = runtime.open(scene.path)
+    copied.vertices = np.array(copied.vertices)
+    again = device.load(copied, upload="dma")
+    assert again.stats["upload_source"] == "mixed" and again.stats["pinned_bytes"] == pinned
+    assert np.array_equal(again.trace(o, d)["t"], ref["t"])
+    for g in (mapped, dma, again):
+        g.close()
+
+
+def test_dma_upload_of_a_scene_many_slots_long(device: Device, tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """A million triangles through 256 KiB slots (hundreds of copies per section, every task
+    reusing its two slots): every ray still hits where the grid is."""
+    _small_slots(device, monkeypatch, 256 << 10)
+    grid = syn.grid_mesh(708, size=10.0)
+    scene = _write(tmp_path, "dma_million", syn.scene_tables([[grid]], [syn.Placement(0)]))
+    gpu = device.load(scene, upload="dma")
+    assert gpu.stats["upload_mode"] == "dma"
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-4.9, 4.9, size=(2048, 2))
+    o = np.column_stack([xy, np.full(len(xy), 2.0)]).astype(np.float32)
+    d = np.tile([0.0, 0, -1], (len(o), 1)).astype(np.float32)
+    r = gpu.trace(o, d)
+    assert r["hit"].all()
+    check_hits_name_containing_triangles(scene, o, d, r, 1e-4)
+    gpu.close()
+
+
+def test_dma_upload_refuses_a_bad_index_before_any_build(device: Device, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """The check runs on the pinned copy, before its copy command: a bad index in the last
+    chunk of many is refused with its code, nothing the load made is left, and the device
+    loads the good scene next."""
+    _small_slots(device, monkeypatch, 64 << 10)
+    tables, _ = _mixed_scene()
+    scene = _write(tmp_path, "dma_bad", tables)
+    idx = np.array(scene.indices)
+    idx[-2] = 1 << 20
+    scene.indices = idx
+    allocs = device.counters["allocs"]
+    frees = device.counters["frees"]
+    with pytest.raises(runtime.SceneFormatError, match="outside its mesh") as refused:
+        device.load(scene, upload="dma")
+    assert refused.value.code == SceneCode.RANGE
+    assert device.staging_ring().pinned_bytes > 0  # the pinned slots stay with the device
+    device.release_transient()  # ... as do the pooled scratch and build storage: free them
+    # _small_slots emptied the pools: every buffer the failed load made is freed now
+    assert device.counters["frees"] - frees == device.counters["allocs"] - allocs > 0
+    good = device.load(runtime.open(scene.path), upload="dma")
+    assert good.stats["upload_mode"] == "dma"
+    good.close()
+
+
+def test_unknown_upload_mode_is_refused(device: Device, tmp_path: Path) -> None:
+    scene = _write(tmp_path, "mode", syn.scene_tables([[syn.grid_mesh(2)]], [syn.Placement(0)]))
+    with pytest.raises(ValueError, match="upload='pcie'"):
+        device.load(scene, upload="pcie")
 
 
 # --- what a load trusts from runtime.open, where it reads, what it keeps ---------------------

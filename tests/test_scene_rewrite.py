@@ -146,8 +146,10 @@ def test_every_table_rewritten_in_place_is_refused_with_its_code(tmp_path: Path)
     same_size_other = _packed(_base_tables(z=-0.5))
     cases: list[RewriteCase] = []
     expected: dict[str, str] = {}
-    for verify in (True, False):
-        tag = "crc" if verify else "nocrc"
+    # "dma": the same rewrites against a load whose checked chunks reach the device by copy
+    # commands out of pinned slots (a discrete GPU's path, forced on lavapipe).
+    for verify, upload in ((True, "auto"), (False, "auto"), (True, "dma")):
+        tag = ("crc" if verify else "nocrc") + ("/dma" if upload == "dma" else "")
         for name, (edit, code) in SAME_SIZE.items():
             data = _mutated(edit)
             assert len(data) == len(base), name
@@ -155,7 +157,7 @@ def test_every_table_rewritten_in_place_is_refused_with_its_code(tmp_path: Path)
                 key = f"{name}/{tag}/{when}"
                 cases.append(RewriteCase(key, _original(tmp_path, key.replace("/", "_")),
                                          _bytes_file(tmp_path, key.replace("/", "_"), data),
-                                         verify_checksums=verify, when=when))
+                                         verify_checksums=verify, when=when, upload=upload))
                 if code is None:
                     expected[key] = "E_HSCENE_CHECKSUM" if verify else "E_HSCENE_CHANGED"
                 elif when == "after_tables" and name not in ("index_past_its_mesh",
@@ -175,7 +177,8 @@ def test_every_table_rewritten_in_place_is_refused_with_its_code(tmp_path: Path)
             cases.append(RewriteCase(key, _original(tmp_path, key.replace("/", "_")),
                                      None if data is None else
                                      _bytes_file(tmp_path, key.replace("/", "_"), data),
-                                     truncate_to=trunc, verify_checksums=verify))
+                                     truncate_to=trunc, verify_checksums=verify,
+                                     upload=upload))
             expected[key] = ("E_HSCENE_CHECKSUM" if verify else "E_HSCENE_CHANGED") \
                 if name == "replaced_by_same_size_scene" else "E_HSCENE_CHANGED"
     assert len(same_size_other) == len(base) and len(other) != len(base)

@@ -33,6 +33,8 @@ class RewriteCase:
     when: str = "before_load"
     """"before_load", or "after_tables": between the load's table check and its vertex and
     index copies (what a writer racing the load does)."""
+    upload: str = "auto"
+    """`Device.load`'s upload mode: "dma" copies through pinned slots even on lavapipe."""
 
 
 def write_cases(path: Path, cases: list[RewriteCase]) -> None:
@@ -67,7 +69,7 @@ def _load(device: Any, case: RewriteCase) -> str:
     else:
         _rewrite(case)
     try:
-        gpu = device.load(scene)
+        gpu = device.load(scene, upload=case.upload)
         gpu.close()
         return "loaded"
     except runtime.SceneFormatError as exc:
