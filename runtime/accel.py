@@ -256,9 +256,8 @@ def _fail(tables: Tables, reason: str) -> SceneFormatError:
 
 
 def check_limits(tables: Tables, limits: DeviceInfo) -> None:
-    """What only the device knows (its geometry, triangle and instance limits), and finite TLAS
-    transforms, on the load's checked private tables. Per group and instance, never per
-    triangle."""
+    """What only the device knows (its geometry, triangle and instance limits), on the load's
+    checked private tables. Per group, never per triangle or instance."""
     meshes, groups, geoms = tables.meshes, tables.groups, tables.geometries
     fg = groups["first_geometry"].astype(np.int64)
     gc = groups["geometry_count"].astype(np.int64)
@@ -276,8 +275,6 @@ def check_limits(tables: Tables, limits: DeviceInfo) -> None:
     if len(tlas) > limits.max_instance_count:
         raise _fail(tables, f"{len(tlas)} TLAS instances, the device takes "
                     f"{limits.max_instance_count}")
-    if len(tlas) and not np.all(np.isfinite(tlas["transform"])):
-        raise _fail(tables, "a TLAS instance transform is not finite")
 
 
 # --- the load ---------------------------------------------------------------------------------

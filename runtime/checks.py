@@ -385,6 +385,19 @@ def _check_instances(v: Mapping[fmt.SectionKind, np.ndarray],
         raise _fail(path, "an instance names a mesh or material that does not exist")
 
 
+def check_tlas_span(groups: np.ndarray, tlas: np.ndarray, start: int,
+                    path: str | os.PathLike[str]) -> None:
+    """`check_tables`' TLAS rules on `tlas`, the run of the TLAS instance table that begins at
+    row `start`, against the (already checked) group table: group ids, custom indices, flags,
+    SBT offsets and finite transforms, with the messages and codes `check_tables` gives.
+
+    Why per span: a loader checks a million instances (64 MiB) chunk by chunk on its upload
+    workers as they read them, in parallel and in cache, instead of in one pass after the read.
+    """
+    _check_tlas({fmt.SectionKind.TLAS_INSTANCES: tlas, fmt.SectionKind.GROUPS: groups}, path)
+    _check_finite("TLAS instance", tlas, ("transform",), path, start)
+
+
 def _check_tlas(v: Mapping[fmt.SectionKind, np.ndarray], path: str | os.PathLike[str]) -> None:
     K = fmt.SectionKind
     tlas, groups = v[K.TLAS_INSTANCES], v[K.GROUPS]
@@ -417,18 +430,25 @@ def _check_values(v: Mapping[fmt.SectionKind, np.ndarray], path: str | os.PathLi
                                 ("instance", v[K.INSTANCES], ("aabb_min", "aabb_max",
                                                               "transform")),
                                 ("TLAS instance", v[K.TLAS_INSTANCES], ("transform",))):
-        for name_of_field in fields:
-            values = table[name_of_field]
-            finite = np.isfinite(values).all(axis=tuple(range(1, values.ndim)))
-            if not finite.all():
-                row = int(np.flatnonzero(~finite)[0])
-                what = "AABB" if name_of_field.startswith("aabb") else "transform"
-                raise _fail(path, f"{name} {row}'s {what} is not finite")
+        _check_finite(name, table, fields, path)
     mats = v[K.MATERIALS]
     if np.any(mats["alpha_mode"] > max(fmt.AlphaMode)) or np.any(mats["double_sided"] > 1):
         raise _fail(path, "a material has an invalid alpha mode or double-sided value")
     if not np.all(np.isfinite(mats["alpha_cutoff"])):
         raise _fail(path, "a material's alpha cutoff is not finite")
+
+
+def _check_finite(name: str, table: np.ndarray, fields: tuple[str, ...],
+                  path: str | os.PathLike[str], start: int = 0) -> None:
+    """Every float of `fields` of every row is finite; the message names the first bad row
+    (counted from `start`, where `table` is a span of a larger table)."""
+    for name_of_field in fields:
+        values = table[name_of_field]
+        finite = np.isfinite(values).all(axis=tuple(range(1, values.ndim)))
+        if not finite.all():
+            row = start + int(np.flatnonzero(~finite)[0])
+            what = "AABB" if name_of_field.startswith("aabb") else "transform"
+            raise _fail(path, f"{name} {row}'s {what} is not finite")
 
 
 _VERTEX_FLOATS = fmt.VERTEX_DTYPE.itemsize // 4

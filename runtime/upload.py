@@ -57,6 +57,7 @@ from .checks import (
     SceneFormatError,
     check_index_span,
     check_tables,
+    check_tlas_span,
     check_vertex_span,
 )
 from .resources import Buffer
@@ -201,9 +202,11 @@ class Source:
 
 def read_tables(source: Source, uploader: Uploader,
                 host_table: Callable[[int], np.ndarray] | None = None) -> Tables:
-    """The tables a build or a shader follows, read into private arrays (the TLAS instances,
-    which may be tens of MiB, on the workers) and checked there: `check_tables` with
-    ``elements=False`` (vertices and indices are checked as they are copied), then the CRCs.
+    """The tables a build or a shader follows, read into private memory and checked there:
+    the small ones first, with `check_tables` (``elements=False``: vertices and indices are
+    checked as they are copied); then the TLAS instances, which may be tens of MiB, on the
+    workers, each chunk checked against the groups as it lands (`check_tlas_span`); then the
+    CRCs.
 
     `host_table(nbytes)`, where given, is the private host memory (a uint8 array) the TLAS
     instances are read into: a buffer that the device copies from or reads itself
@@ -213,22 +216,31 @@ def read_tables(source: Source, uploader: Uploader,
     """
     arrays: dict[fmt.SectionKind, np.ndarray] = {}
     for kind in TABLE_SECTIONS:
-        dtype = fmt.SECTION_DTYPES[kind]
-        count = source.count(kind)
-        if kind == K.TLAS_INSTANCES and host_table is not None:
-            arr = host_table(count * dtype.itemsize).view(dtype)
-        else:
-            arr = np.empty(count, dtype)
-        source.queue(uploader, "tables", kind, arr.view(np.uint8), None, True)
-        arrays[kind] = arr
+        if kind != K.TLAS_INSTANCES:
+            arrays[kind] = np.empty(source.count(kind), fmt.SECTION_DTYPES[kind])
+            source.queue(uploader, "tables", kind, arrays[kind].view(np.uint8), None, True)
     crcs = uploader.wait("tables").crcs
     nv, ni = source.count(K.VERTICES), source.count(K.INDICES)
     views = dict(arrays)
-    # Counts only: with elements=False check_tables reads no vertex, index or instance value.
+    # Counts only: with elements=False check_tables reads no vertex, index or instance value,
+    # and the TLAS instances are checked below, chunk by chunk.
     views[K.VERTICES] = np.broadcast_to(np.zeros((), fmt.VERTEX_DTYPE), (nv,))
     views[K.INDICES] = np.broadcast_to(np.zeros((), fmt.INDEX_DTYPE), (ni,))
     views[K.INSTANCES] = np.zeros(0, fmt.INSTANCE_DTYPE)
+    views[K.TLAS_INSTANCES] = np.zeros(0, fmt.TLAS_INSTANCE_DTYPE)
     check_tables(views, source.path, elements=False)
+
+    dtype = fmt.TLAS_INSTANCE_DTYPE
+    nbytes = source.count(K.TLAS_INSTANCES) * dtype.itemsize
+    tlas = (host_table(nbytes) if host_table is not None else np.empty(nbytes, np.uint8))
+    groups, path = arrays[K.GROUPS], source.path
+
+    def check_tlas(chunk: np.ndarray, at: int) -> None:
+        check_tlas_span(groups, chunk.view(dtype), at // dtype.itemsize, path)
+
+    source.queue(uploader, "tlas", K.TLAS_INSTANCES, tlas, check_tlas, True)
+    crcs.update(uploader.wait("tlas").crcs)
+    arrays[K.TLAS_INSTANCES] = tlas.view(dtype)
     for kind in TABLE_SECTIONS:
         source.verify(kind, crcs.get(kind))
     return Tables(path=source.path, meshes=arrays[K.MESHES], groups=arrays[K.GROUPS],

@@ -548,7 +548,7 @@ def test_refused_file_read_goes_through_the_bounce_buffer(device: Device, tmp_pa
     scene = _write(tmp_path, "refused", tables)
     ref = device.load(scene)
     monkeypatch.setattr(upload.os, "preadv", refuse_once_per_task)
-    gpu = device.load(scene)
+    gpu = device.load(scene, upload="mapped")  # a dma upload reads into pinned memory
     assert refused and gpu.stats["upload_bounced_steps"] >= 1
     assert gpu.stats["upload_source"] == "file" and gpu.stats["checksums"] == "verified"
     o, d, r = _trace_mixed(gpu, scene)
