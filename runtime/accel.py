@@ -40,6 +40,7 @@ Invariants:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -64,7 +65,7 @@ from .upload import (
 )
 
 if TYPE_CHECKING:
-    from .device import Device, DeviceInfo
+    from .device import Device, DeviceInfo, Submission
 
 AS_STORAGE_ALIGNMENT = 256
 DEFAULT_SCRATCH_BUDGET = 256 << 20
@@ -74,6 +75,9 @@ STORAGE_USAGE = (vk.VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR
 SCRATCH_USAGE = vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT
 COMPACTED_SIZE_QUERY = vk.VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR
 UPLOAD_MODES = ("auto", "dma", "mapped")
+WAVES_PER_BATCH = 4
+"""BLAS runs per build batch in a DMA load: the first run builds while the rest uploads."""
+K = fmt.SectionKind
 
 
 @dataclass(frozen=True)
@@ -340,14 +344,17 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
     storage = allocate_blas(device, inputs, plan, options, owned)
     times["blas_setup_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    times["upload_copy_s"], times["upload_wait_s"], times["upload_staging_s"] = \
-        finish_inputs(device, uploader, source, staged, buffers, ring)
-    times["upload_s"] = times["upload_issue_s"] + time.perf_counter() - t
-
-    t = time.perf_counter()
-    times["blas_build_s"] = build_blas(device, inputs, plan, owned)
-    times["blas_s"] = times["blas_setup_s"] + time.perf_counter() - t
+    waves = len(plan.batches)
+    if ring is not None and inputs.count:
+        waves = _upload_and_build(device, inputs, plan, owned, uploader, source, ring, times)
+    else:
+        t = time.perf_counter()
+        times["upload_copy_s"], times["upload_wait_s"], times["upload_staging_s"] = \
+            finish_inputs(device, uploader, source, staged, buffers, ring)
+        times["upload_s"] = times["upload_issue_s"] + time.perf_counter() - t
+        t = time.perf_counter()
+        times["blas_build_s"] = build_blas(device, inputs, plan, owned)
+        times["blas_s"] = times["blas_setup_s"] + time.perf_counter() - t
 
     t = time.perf_counter()
     alloc0 = device.counters["alloc_s"]
@@ -373,7 +380,36 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
     times["tlas_s"] = time.perf_counter() - t
     return {"inputs": inputs, "plan": plan, "compaction": compaction,
             "upload_bytes": upload_bytes, "staged": bool(staged), "tlas_address": tlas_address,
-            "max_sbt_offset": max_sbt, "instance_bytes": int(instances.nbytes)}
+            "max_sbt_offset": max_sbt, "instance_bytes": int(instances.nbytes),
+            "build_waves": waves}
+
+
+def _upload_and_build(device: Device, inputs: BlasInputs, plan: BuildPlan, owned: Owned,
+                      uploader: Uploader, source: Source, ring: StagingRing,
+                      times: dict[str, float]) -> int:
+    """A DMA load's upload and BLAS build, overlapped: waves of BLASes are submitted as their
+    bytes land (`build_blas_waves`), then the rest of the upload is waited for and its CRCs
+    verified, then the builds. `blas_build_s` runs from the first wave's submission to the last
+    one's end, so it includes the upload's tail."""
+    buffers = owned.buffers
+    v_lo, v_hi, i_lo, i_hi = wave_bytes(inputs, buffers["vertices"].address,
+                                        buffers["indices"].address)
+
+    def ready(s: int, e: int) -> None:
+        uploader.ready("inputs", K.VERTICES, int(v_lo[s:e].min()), int(v_hi[s:e].max()))
+        uploader.ready("inputs", K.INDICES, int(i_lo[s:e].min()), int(i_hi[s:e].max()))
+
+    t = time.perf_counter()
+    waves = plan_waves(inputs, plan.batches, WAVES_PER_BATCH)
+    subs = build_blas_waves(device, inputs, owned, waves, ready)
+    try:
+        times["upload_copy_s"], times["upload_wait_s"], times["upload_staging_s"] = \
+            finish_inputs(device, uploader, source, [], buffers, ring)
+        times["upload_s"] = times["upload_issue_s"] + time.perf_counter() - t
+    finally:
+        times["blas_build_s"] = device.finish(subs)
+    times["blas_s"] = times["blas_setup_s"] + time.perf_counter() - t
+    return len(waves)
 
 
 def group_geometries(tables: Tables, vertex_address: int, index_address: int,
@@ -532,32 +568,97 @@ def build_blas(device: Device, inputs: BlasInputs, plan: BuildPlan, owned: Owned
     """Phase 2c: every BLAS in one submission, one vkCmdBuildAccelerationStructuresKHR per batch,
     then the compacted-size query if there is a query pool. Needs: the vertex and index bytes on
     the device. Returns the submission's seconds (0 without BLAS)."""
-    nblas = inputs.count
-    if not nblas:
+    if not inputs.count:
         return 0.0
+    waves = [(s, e, k) for k, (s, e) in enumerate(plan.batches)]
+    return device.submit(lambda cmd: [_record_wave(device, inputs, owned, waves, w, cmd)
+                                      for w in range(len(waves))])
+
+
+def build_blas_waves(device: Device, inputs: BlasInputs, owned: Owned,
+                     waves: list[tuple[int, int, int]], ready: Callable[[int, int], None]
+                     ) -> list[Submission]:
+    """Phase 2c, overlapped with the upload: each wave (a run of BLASes of one batch,
+    `plan_waves`) is submitted as soon as `ready(start, end)` says the bytes it reads have been
+    checked and their copies submitted, while later bytes are still being read. Returns the
+    submissions, for `Device.finish`.
+
+    Why it is sound: a wave's command buffer is submitted after the copies it reads, on the same
+    queue, and each copy ends with a barrier to acceleration-structure builds; waves of one
+    batch use disjoint scratch, and the first wave of a batch starts with a barrier after every
+    build before it (the scratch is reused)."""
+    subs: list[Submission] = []
+    try:
+        for w, (s, e, _) in enumerate(waves):
+            ready(s, e)
+            subs.append(device.submit_async(
+                lambda cmd, w=w: _record_wave(device, inputs, owned, waves, w, cmd)))
+    except BaseException:
+        device.finish(subs)
+        raise
+    return subs
+
+
+def _record_wave(device: Device, inputs: BlasInputs, owned: Owned,
+                 waves: list[tuple[int, int, int]], w: int, cmd: Any) -> None:
+    """Record wave `w` of `waves` ((start, end, batch) runs in build order): a barrier where a
+    batch begins (the pooled scratch was last written by an earlier build), the query pool's
+    reset before the first, the build, and after the last the compacted-size query."""
+    s, e, batch = waves[w]
     procs = device.procs
-    handles = vk.ffi.new("VkAccelerationStructureKHR[]", owned.blas)
-    build = procs.vkCmdBuildAccelerationStructuresKHR
-    info_ptr = inputs.info_pointer()
+    query_pool = owned.query_pool
+    nblas = inputs.count
+    if w == 0 or waves[w - 1][2] != batch:
+        _as_barrier(device, cmd)
+    if w == 0 and query_pool is not None:
+        vk.lib.vkCmdResetQueryPool(cmd, query_pool, 0, nblas)
     pp = vk.ffi.cast("VkAccelerationStructureBuildRangeInfoKHR **",
                      inputs.range_pointers.ctypes.data)
-    query_pool = owned.query_pool
-
-    def record(cmd: Any) -> None:
-        # The pooled scratch was last written by an earlier load's builds.
+    procs.vkCmdBuildAccelerationStructuresKHR(cmd, e - s, inputs.info_pointer() + s, pp + s)
+    if w == len(waves) - 1 and query_pool is not None:
         _as_barrier(device, cmd)
-        if query_pool is not None:
-            vk.lib.vkCmdResetQueryPool(cmd, query_pool, 0, nblas)
-        for k, (s, e) in enumerate(plan.batches):
-            if k:  # the next batch reuses the scratch the previous one wrote
-                _as_barrier(device, cmd)
-            build(cmd, e - s, info_ptr + s, pp + s)
-        if query_pool is not None:
-            _as_barrier(device, cmd)
-            procs.vkCmdWriteAccelerationStructuresPropertiesKHR(
-                cmd, nblas, handles, COMPACTED_SIZE_QUERY, query_pool, 0)
+        handles = vk.ffi.new("VkAccelerationStructureKHR[]", owned.blas)
+        procs.vkCmdWriteAccelerationStructuresPropertiesKHR(
+            cmd, nblas, handles, COMPACTED_SIZE_QUERY, query_pool, 0)
 
-    return device.submit(record)
+
+def plan_waves(inputs: BlasInputs, batches: list[tuple[int, int]], per_batch: int
+               ) -> list[tuple[int, int, int]]:
+    """(start, end, batch) runs of BLASes in build order: each batch cut into at most
+    `per_batch` runs of about equal triangle counts, so that a build starts on the first run
+    while the others' bytes upload."""
+    tri = _blas_triangles(inputs)
+    waves: list[tuple[int, int, int]] = []
+    for k, (s, e) in enumerate(batches):
+        csum = np.cumsum(tri[s:e])
+        goal = csum[-1] * np.arange(1, per_batch) / per_batch
+        cuts = s + 1 + np.searchsorted(csum, goal, side="left")
+        bounds = np.unique(np.concatenate([[s], np.clip(cuts, s + 1, e), [e]]))
+        waves += [(int(a), int(b), k) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    return waves
+
+
+def wave_bytes(inputs: BlasInputs, vertex_address: int, index_address: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per BLAS, the [lo, hi) byte ranges of the vertex and of the index buffer its geometries
+    read (vertex lo, vertex hi, index lo, index hi): what a wave waits for."""
+    gc = inputs.infos["geometryCount"][:inputs.count].astype(np.int64)
+    first = np.cumsum(gc) - gc
+    rows = np.arange(int(gc.sum())) - np.repeat(first, gc) + np.repeat(inputs.first_geometry, gc)
+    geo = inputs.geometries[rows]
+    v_lo = (inputs.vertex_address[rows] - np.uint64(vertex_address)).astype(np.int64)
+    v_hi = v_lo + (geo["maxVertex"].astype(np.int64) + 1) * VERTEX_STRIDE
+    i_lo = (inputs.index_address[rows] - np.uint64(index_address)).astype(np.int64)
+    i_hi = i_lo + inputs.ranges["primitiveCount"][rows].astype(np.int64) * 3 \
+        * fmt.INDEX_DTYPE.itemsize
+    return (np.minimum.reduceat(v_lo, first), np.maximum.reduceat(v_hi, first),
+            np.minimum.reduceat(i_lo, first), np.maximum.reduceat(i_hi, first))
+
+
+def _blas_triangles(inputs: BlasInputs) -> np.ndarray:
+    gc = inputs.infos["geometryCount"][:inputs.count].astype(np.int64)
+    csum = np.concatenate([[0], np.cumsum(inputs.primitive_counts.astype(np.int64))])
+    return csum[inputs.first_geometry + gc] - csum[inputs.first_geometry]
 
 
 def compact_blas(device: Device, plan: BuildPlan, storage: BlasStorage, options: BuildOptions,
@@ -721,6 +822,7 @@ def _stats(device: Device, tables: Tables, options: BuildOptions, facts: dict[st
         "blas_count": inputs.count,
         "instances": len(tables.tlas_instances),
         "batches": len(plan.batches),
+        "build_waves": facts["build_waves"],
         "build_flags": "fast_build" if options.fast_build else "fast_trace",
         "compacted": bool(options.compact and inputs.count and not compaction.skipped),
         "compaction_skipped": compaction.skipped,

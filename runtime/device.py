@@ -47,6 +47,16 @@ REQUIRED_EXTENSIONS = (
 PREFERENCES = ("auto", "lavapipe", "gpu")
 
 
+@dataclass
+class Submission:
+    """A command buffer submitted by `Device.submit_async`, and its fence."""
+
+    cmd: Any
+    fence: Any
+    submitted_at: float = 0.0
+    pending: bool = False
+
+
 class DeviceError(RuntimeError):
     """No Vulkan device qualifies, or the Vulkan loader itself is missing."""
 
@@ -468,6 +478,57 @@ class Device:
         elapsed = time.perf_counter() - t0
         vk.check(vk.lib.vkResetFences(self.device, 1, fences), "vkResetFences")
         return elapsed
+
+    def submit_async(self, record: Callable[[Any], None]) -> Submission:
+        """Record into a command buffer of its own and submit it, without waiting: the caller
+        goes on (queueing the next build while copies land) and ends it with `finish`."""
+        keep: list[Any] = []
+        alloc = vk.new("VkCommandBufferAllocateInfo", keep,
+                       sType=vk.VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO,
+                       commandPool=self.command_pool, level=vk.VK_COMMAND_BUFFER_LEVEL_PRIMARY,
+                       commandBufferCount=1)
+        cmd = vk.ffi.new("VkCommandBuffer[]", 1)
+        vk.check(vk.lib.vkAllocateCommandBuffers(self.device, alloc, cmd),
+                 "vkAllocateCommandBuffers")
+        fence_info = vk.new("VkFenceCreateInfo", keep, sType=vk.VK_STRUCTURE_TYPE_FENCE_CREATE_INFO)
+        fence = vk.ffi.new("VkFence[]", 1)
+        vk.check(vk.lib.vkCreateFence(self.device, fence_info, vk.ffi.NULL, fence),
+                 "vkCreateFence")
+        sub = Submission(cmd=cmd, fence=fence)
+        try:
+            begin = vk.new("VkCommandBufferBeginInfo", keep,
+                           sType=vk.VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO,
+                           flags=vk.VK_COMMAND_BUFFER_USAGE_ONE_TIME_SUBMIT_BIT)
+            vk.check(vk.lib.vkBeginCommandBuffer(cmd[0], begin), "vkBeginCommandBuffer")
+            record(cmd[0])
+            vk.check(vk.lib.vkEndCommandBuffer(cmd[0]), "vkEndCommandBuffer")
+            info = vk.new("VkSubmitInfo", keep, sType=vk.VK_STRUCTURE_TYPE_SUBMIT_INFO,
+                          commandBufferCount=1, pCommandBuffers=cmd)
+            sub.submitted_at = time.perf_counter()
+            with self.queue_lock:
+                vk.check(vk.lib.vkQueueSubmit(self.queue, 1, info, fence[0]), "vkQueueSubmit")
+            sub.pending = True
+        except BaseException:
+            self.finish([sub])
+            raise
+        return sub
+
+    def finish(self, submissions: list[Submission]) -> float:
+        """Wait for `submissions` (from `submit_async`) and free their command buffers and
+        fences; returns the seconds from the first submit to the moment the last was seen
+        done (0 without any)."""
+        t_first = min((s.submitted_at for s in submissions if s.pending), default=None)
+        for s in submissions:
+            if s.pending:
+                vk.check(vk.lib.vkWaitForFences(self.device, 1, s.fence, 1, 2**63 - 1),
+                         "vkWaitForFences")
+                s.pending = False
+        done = time.perf_counter()
+        for s in submissions:
+            vk.lib.vkDestroyFence(self.device, s.fence[0], vk.ffi.NULL)
+            vk.lib.vkFreeCommandBuffers(self.device, self.command_pool, 1, s.cmd)
+        submissions.clear()
+        return done - t_first if t_first is not None else 0.0
 
     def barrier(self, cmd: Any, src_stage: int, src_access: int, dst_stage: int,
                 dst_access: int) -> None:

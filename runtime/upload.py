@@ -145,8 +145,9 @@ class Source:
             return entry[1] // fmt.SECTION_DTYPES[kind].itemsize
         return len(getattr(self.scene, fmt.SECTION_ATTRIBUTES[kind]))
 
-    def queue(self, uploader: Uploader, group: str, kind: fmt.SectionKind, dst: np.ndarray,
-              check: Check | None, direct: bool) -> None:
+    def queue(self, uploader: Uploader, group: str, kind: fmt.SectionKind,
+              dst: np.ndarray | DmaTarget, check: Check | None, direct: bool,
+              defer: bool = False) -> None:
         """Queue the copy of section `kind` into the uint8 array `dst` (its exact size), each
         chunk checked by `check` where the bytes land (`direct`: `dst` is host-cached memory,
         else in a bounce buffer first) before it is copied on."""
@@ -170,7 +171,7 @@ class Source:
             self.from_arrays.add(kind)
             read = _array_reader(src.view(np.uint8))
         uploader.transfer(group, kind, read, dst, check, direct, itemsize,
-                          crc=kind in self.expected_crc and entry is not None)
+                          crc=kind in self.expected_crc and entry is not None, defer=defer)
 
     def verify(self, kind: fmt.SectionKind, crc: int | None) -> None:
         """Refuse section `kind` if its copy's CRC-32 is not the one `runtime.open` verified."""
@@ -277,13 +278,24 @@ class GroupResult:
     """CRC-32 of each section whose tasks computed one, combined in order."""
 
 
+@dataclass
+class Task:
+    """One worker task: bytes [start, end) of a section, and its future."""
+
+    kind: fmt.SectionKind
+    start: int
+    end: int
+    future: Future
+
+
 class Uploader:
     """Checked copies on worker threads, in named groups so a phase waits only for its own."""
 
     def __init__(self, threads: int) -> None:
         threads = threads or max(1, min(8, os.cpu_count() or 1))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="himalaya-upload")
-        self._tasks: dict[str, list[tuple[fmt.SectionKind, Future]]] = {}
+        self._tasks: dict[str, list[Task]] = {}
+        self._deferred: dict[str, list[tuple[float, fmt.SectionKind, int, int, tuple]]] = {}
         self.threads = threads
         self.bounced = 0
         """Steps that went through a bounce buffer (destination not host-cached, or the
@@ -293,28 +305,49 @@ class Uploader:
 
     def transfer(self, group: str, kind: fmt.SectionKind, read: Reader,
                  dst: np.ndarray | DmaTarget, check: Check | None, direct: bool, itemsize: int,
-                 *, crc: bool) -> None:
+                 *, crc: bool, defer: bool = False) -> None:
         """Queue `dst` (a uint8 array, or a device buffer's range filled by copies out of
-        pinned slots) filled by `read`, in tasks of whole elements of `itemsize`."""
+        pinned slots) filled by `read`, in tasks of whole elements of `itemsize`. With
+        `defer`, the tasks wait for `start(group)`, which interleaves the group's sections."""
         most = STEP
         if isinstance(dst, DmaTarget):
             self._rings.add(dst.ring)
             most = min(STEP, dst.ring.slot_bytes)  # a step fills at most one slot
         step = max(itemsize, most - most % itemsize)
         span = step * max(1, UPLOAD_CHUNK // step)
-        tasks = self._tasks.setdefault(group, [])
         for a in range(0, len(dst), span):
             b = min(a + span, len(dst))
-            tasks.append((kind, self._pool.submit(self._run, read, dst[a:b], a, step, check,
-                                                  direct, crc)))
+            args = (read, dst[a:b], a, step, check, direct, crc)
+            if defer:
+                self._deferred.setdefault(group, []).append((a / len(dst), kind, a, b, args))
+            else:
+                self._submit(group, kind, a, b, args)
+
+    def start(self, group: str) -> None:
+        """Submit `group`'s deferred tasks in order of their position in their section, so that
+        every section's first bytes land first (a build of the first BLASes needs the first
+        vertices and the first indices, not all vertices first)."""
+        for _, kind, a, b, args in sorted(self._deferred.pop(group, []), key=lambda t: t[0]):
+            self._submit(group, kind, a, b, args)
+
+    def ready(self, group: str, kind: fmt.SectionKind, lo: int, hi: int) -> None:
+        """Block until every task of `group` writing bytes [lo, hi) of section `kind` has
+        ended (its chunks checked, and with DMA their copies submitted); re-raise its error."""
+        for task in self._tasks.get(group, []):
+            if task.kind == kind and task.start < hi and task.end > lo:
+                task.future.result()
+
+    def _submit(self, group: str, kind: fmt.SectionKind, a: int, b: int, args: tuple) -> None:
+        self._tasks.setdefault(group, []).append(
+            Task(kind, a, b, self._pool.submit(self._run, *args)))
 
     def wait(self, group: str) -> GroupResult:
         """Block until every task of `group` has ended, then re-raise the first error."""
         tasks = self._tasks.pop(group, [])
         try:
-            results = [(kind, f.result()) for kind, f in tasks]
+            results = [(t.kind, t.future.result()) for t in tasks]
         except BaseException:
-            wait_all([f for _, f in tasks])  # the others may still be writing: let them end
+            wait_all([t.future for t in tasks])  # the others may still be writing: let them end
             raise
         crcs: dict[fmt.SectionKind, int] = {}
         for kind, (_, _, crc, length) in results:
@@ -522,7 +555,7 @@ def start_inputs(device: Device, tables: Tables, source: Source, uploader: Uploa
             buf = buffers[name] = device.create_buffer(
                 nbytes, usage | vk.VK_BUFFER_USAGE_TRANSFER_DST_BIT, host="none")
             source.queue(uploader, "inputs", kind, DmaTarget(ring, buf, 0, nbytes),
-                         checks[kind], True)
+                         checks[kind], True, defer=True)
             nbytes_total += nbytes
             continue
         buf, stage = input_buffer(device, nbytes, usage)
@@ -534,6 +567,7 @@ def start_inputs(device: Device, tables: Tables, source: Source, uploader: Uploa
         source.queue(uploader, "inputs", kind, target.view()[:nbytes], checks[kind],
                      target.host_cached)
         nbytes_total += nbytes
+    uploader.start("inputs")
     return staged, nbytes_total
 
 

@@ -382,7 +382,8 @@ def test_dma_upload_traces_like_the_mapped_upload(device: Device, tmp_path: Path
     """Forced on lavapipe, the discrete GPU's path (chunks read into pinned slots, checked and
     CRC'd there, copied into device-local buffers by copy commands; the TLAS table patched in a
     pinned buffer and copied) gives the mapped upload's hits bit for bit, from the file with
-    its CRCs verified and from replaced arrays, and reuses its pinned slots on the next load."""
+    its CRCs verified and from replaced arrays; its pinned slots stay with the device, at most
+    a lane per worker thread."""
     _small_slots(device, monkeypatch, 64 << 10)
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "dma", tables)
@@ -400,7 +401,10 @@ def test_dma_upload_traces_like_the_mapped_upload(device: Device, tmp_path: Path
     copied = runtime.open(scene.path)
     copied.vertices = np.array(copied.vertices)
     again = device.load(copied, upload="dma")
-    assert again.stats["upload_source"] == "mixed" and again.stats["pinned_bytes"] == pinned
+    assert again.stats["upload_source"] == "mixed"
+    # one lane per task running at once, at most one per worker thread, kept between loads
+    most = again.stats["upload_threads"] * staging.SLOTS_PER_LANE * (64 << 10)
+    assert pinned <= again.stats["pinned_bytes"] <= most
     assert np.array_equal(again.trace(o, d)["t"], ref["t"])
     for g in (mapped, dma, again):
         g.close()
@@ -449,6 +453,56 @@ def test_dma_upload_refuses_a_bad_index_before_any_build(device: Device, tmp_pat
     good = device.load(runtime.open(scene.path), upload="dma")
     assert good.stats["upload_mode"] == "dma"
     good.close()
+
+
+def test_plan_waves_cut_each_batch_in_order_and_wave_bytes_cover_its_meshes(
+        device: Device, tmp_path: Path) -> None:
+    """Waves tile the BLASes in build order, never straddle a batch, at most `per_batch` per
+    batch; each BLAS's byte ranges are exactly its meshes' vertex and index bytes."""
+    groups = [[syn.grid_mesh(2 + k), syn.grid_mesh(1 + k % 3, z=0.5)] for k in range(9)]
+    tables = syn.scene_tables(groups, [syn.Placement(k) for k in range(9)])
+    scene = _write(tmp_path, "waves", tables)
+    up = upload.Uploader(1)
+    try:
+        t = upload.read_tables(upload.Source(scene), up)
+    finally:
+        up.close()
+    inputs = accel.group_geometries(t, 1 << 20, 1 << 30, accel.BuildOptions())
+    batches = [(0, 2), (2, 3), (3, 9)]
+    waves = accel.plan_waves(inputs, batches, 4)
+    assert [w[0] for w in waves] == [0] + [w[1] for w in waves[:-1]] and waves[-1][1] == 9
+    for s, e, k in waves:
+        assert batches[k][0] <= s < e <= batches[k][1]
+    counts = [sum(w[2] == k for w in waves) for k in range(3)]
+    assert counts[:2] == [2, 1] and 2 <= counts[2] <= 4  # at most 4, by equal triangle counts
+    v_lo, v_hi, i_lo, i_hi = accel.wave_bytes(inputs, 1 << 20, 1 << 30)
+    m = t.meshes
+    for b in range(9):
+        rows = m[m["group_id"] == b]
+        assert v_lo[b] == rows["first_vertex"].min() * 56
+        assert v_hi[b] == (rows["first_vertex"] + rows["vertex_count"]).max() * 56
+        assert i_lo[b] == rows["first_index"].min() * 4
+        assert i_hi[b] == (rows["first_index"] + rows["index_count"]).max() * 4
+
+
+def test_dma_load_builds_in_waves_as_bytes_land(device: Device, tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """Several BLASes in one batch build in several waves, each submitted once its own bytes
+    are checked, and trace exactly as one mapped build of all of them."""
+    _small_slots(device, monkeypatch, 64 << 10)
+    groups = [[syn.grid_mesh(24, z=-0.1 * k)] for k in range(8)]
+    tables = syn.scene_tables(groups, [syn.Placement(k) for k in range(8)])
+    scene = _write(tmp_path, "waves_load", tables)
+    o, d = camera_rays(np.array([-0.5, -0.5, -1.0]), np.array([0.5, 0.5, 0.0]), 3, 24)
+    mapped = device.load(scene, upload="mapped")
+    dma = device.load(scene, upload="dma")
+    assert mapped.stats["build_waves"] == 1 and dma.stats["build_waves"] == 4
+    ref, r = mapped.trace(o, d), dma.trace(o, d)
+    assert r["hit"].any()
+    for field in ("hit", "t", "primitive", "instance"):
+        assert np.array_equal(r[field], ref[field]), field
+    mapped.close()
+    dma.close()
 
 
 def test_unknown_upload_mode_is_refused(device: Device, tmp_path: Path) -> None:
