@@ -163,9 +163,12 @@ class Owned:
     blas: list[Any] = field(default_factory=list)
     tlas: Any = None
     query_pool: Any = None
+    submissions: list[Submission] = field(default_factory=list)
+    """Submitted without waiting (`Device.submit_async`), not finished yet."""
 
     def release(self, device: Device) -> None:
         vk.lib.vkDeviceWaitIdle(device.device)
+        device.finish(self.submissions)
         destroy = device.procs.vkDestroyAccelerationStructureKHR
         for h in [*self.blas, self.tlas]:
             if h is not None:
@@ -294,7 +297,8 @@ def load(device: Device, scene: Scene, options: BuildOptions) -> GpuScene:
     ring = _ring(device, options)
     waited0 = ring.waited_s() if ring is not None else 0.0
     try:
-        tables = read_tables(source, uploader, tlas_table_memory(device, owned.buffers))
+        tables = read_tables(source, uploader,
+                             tlas_table_memory(device, owned.buffers, dma=ring is not None))
         check_limits(tables, device.info)
         times = {"validate_s": time.perf_counter() - t_start}
         facts = _run_phases(device, tables, options, owned, uploader, source, times, ring)
@@ -335,6 +339,12 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
     instances = tables.tlas_instances
     t = time.perf_counter()
     staged, upload_bytes = start_inputs(device, tables, source, uploader, buffers, ring)
+    # A DMA load's checked TLAS table goes to the device now, beside the BLAS builds; its BLAS
+    # addresses are patched in there later (`runtime.tlas_patch`).
+    table_copy = ring is not None and "staging_instances" in buffers
+    if table_copy:
+        owned.submissions.append(
+            device.submit_async(lambda cmd: copy_for_patch(device, cmd, buffers)))
     times["upload_issue_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -370,13 +380,21 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
     times["geometry_info_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    max_sbt, times["instances_copy_s"] = write_tlas_instances(device, tables, instances,
-                                                              blas_address, buffers)
+    prelude = None
+    if table_copy:
+        times["instances_copy_s"] = device.finish(owned.submissions)
+        max_sbt, prelude = patch_on_device(device, instances, blas_address, buffers)
+    else:
+        max_sbt, times["instances_copy_s"] = write_tlas_instances(device, tables, instances,
+                                                                  blas_address, buffers)
     times["instances_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    tlas_address, times["tlas_build_s"] = build_tlas(device, plan.tlas, storage.scratch_base,
-                                                     owned)
+    try:
+        tlas_address, times["tlas_build_s"] = build_tlas(device, plan.tlas,
+                                                         storage.scratch_base, owned, prelude)
+    finally:
+        device.destroy_buffer(buffers.pop("blas_addresses", None))
     times["tlas_s"] = time.perf_counter() - t
     return {"inputs": inputs, "plan": plan, "compaction": compaction,
             "upload_bytes": upload_bytes, "staged": bool(staged), "tlas_address": tlas_address,
@@ -758,12 +776,42 @@ def write_tlas_instances(device: Device, tables: Tables, instances: np.ndarray,
     return max_sbt, finish_tlas_table(device, buffers)
 
 
-def build_tlas(device: Device, tlas: TlasInputs, scratch_base: int,
-               owned: Owned) -> tuple[int, float]:
+def copy_for_patch(device: Device, cmd: Any, buffers: dict[str, Buffer]) -> None:
+    """Record the copy of the checked TLAS table from its pinned staging buffer into the
+    ``instances`` buffer, then a barrier to the patch shader that rewrites it."""
+    src, dst = buffers["staging_instances"], buffers["instances"]
+    region = vk.ffi.new("VkBufferCopy *", {"srcOffset": 0, "dstOffset": 0, "size": dst.size})
+    vk.lib.vkCmdCopyBuffer(cmd, src.handle, dst.handle, 1, region)
+    device.barrier(cmd, vk.VK_PIPELINE_STAGE_TRANSFER_BIT, vk.VK_ACCESS_TRANSFER_WRITE_BIT,
+                   vk.VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT,
+                   vk.VK_ACCESS_SHADER_READ_BIT | vk.VK_ACCESS_SHADER_WRITE_BIT)
+
+
+def patch_on_device(device: Device, instances: np.ndarray, blas_address: np.ndarray,
+                    buffers: dict[str, Buffer]) -> tuple[int, Callable[[Any], None]]:
+    """Phase 4 of a DMA load: the group → BLAS address table in a ``blas_addresses`` buffer
+    (freed after the TLAS build), and the recording of the patch dispatch that
+    `build_tlas` runs first. The table on the device is the checked one (`copy_for_patch`).
+    Returns the largest SBT record offset (read from the checked host copy) and the prelude."""
+    n = len(instances)
+    sbt = instances["sbt_offset_flags"] & np.uint32(fmt.MAX_SBT_OFFSET)
+    max_sbt = int(sbt.max()) if n else 0
+    table = np.ascontiguousarray(blas_address if len(blas_address) else np.zeros(1, np.uint64))
+    addresses = buffers["blas_addresses"] = upload_table(
+        device, table, vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT
+        | vk.VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT)
+    patch = device.tlas_patch()
+    target = buffers["instances"].address
+    return max_sbt, lambda cmd: patch.record(cmd, target, addresses.address, n)
+
+
+def build_tlas(device: Device, tlas: TlasInputs, scratch_base: int, owned: Owned,
+               prelude: Callable[[Any], None] | None = None) -> tuple[int, float]:
     """Phase 5: the TLAS over `owned.buffers["instances"]`, in its own buffer, built with the
     scratch the BLASes used (after a barrier). Needs: every BLAS built (and compacted) and the
-    instance buffer written. Promises: traces recorded later see the finished TLAS. Returns
-    its device address and the build submission's seconds."""
+    instance buffer written, or written by `prelude`, recorded first in the same submission
+    (the TLAS patch). Promises: traces recorded later see the finished TLAS. Returns its device
+    address and the build submission's seconds."""
     procs = device.procs
     tlas.geometry.geometry.instances.data.deviceAddress = owned.buffers["instances"].address
     owned.buffers["tlas"] = device.create_buffer(tlas.size, STORAGE_USAGE)
@@ -777,6 +825,8 @@ def build_tlas(device: Device, tlas: TlasInputs, scratch_base: int,
     tranges = vk.ffi.new("VkAccelerationStructureBuildRangeInfoKHR *[]", [trange])
 
     def record(cmd: Any) -> None:
+        if prelude is not None:
+            prelude(cmd)
         # BLAS builds/copies (earlier submissions) -> TLAS build reads them; the BLAS
         # builds' scratch -> the TLAS build's scratch.
         _as_barrier(device, cmd)

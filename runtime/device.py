@@ -36,6 +36,7 @@ from . import accel, rt_pipeline, vk
 from .resources import Buffer, GpuScene
 from .scene import Scene
 from .staging import StagingRing
+from .tlas_patch import TlasPatch
 
 ENV_DEVICE = "HIMALAYA_DEVICE"
 ENV_VALIDATION = "HIMALAYA_VALIDATION"
@@ -120,6 +121,7 @@ class Device:
         self._closed = False
         self._scenes: list[GpuScene] = []
         self._pipeline: rt_pipeline.TracePipeline | None = None
+        self._patch: TlasPatch | None = None
         self.timings: dict[str, float] = {}
         self.counters: dict[str, float] = {"alloc_s": 0.0, "allocs": 0, "free_s": 0.0,
                                            "frees": 0}
@@ -553,6 +555,12 @@ class Device:
         self._scenes.append(gpu)
         return gpu
 
+    def tlas_patch(self) -> TlasPatch:
+        """The TLAS patch compute pipeline, created on first use (a DMA load's phase 4)."""
+        if self._patch is None:
+            self._patch = TlasPatch(self)
+        return self._patch
+
     def trace_pipeline(self) -> rt_pipeline.TracePipeline:
         """The ray tracing pipeline, created on first use and shared by this device's scenes."""
         if self._pipeline is None:
@@ -569,6 +577,8 @@ class Device:
         self.release_transient()
         if self._pipeline is not None:
             self._pipeline.close()
+        if self._patch is not None:
+            self._patch.close()
         vk.lib.vkDestroyFence(self.device, self.fence, vk.ffi.NULL)
         vk.lib.vkDestroyCommandPool(self.device, self.command_pool, vk.ffi.NULL)
         vk.lib.vkDestroyDevice(self.device, vk.ffi.NULL)

@@ -339,6 +339,19 @@ PUSH_CONSTANTS_DTYPE = np.dtype(
 """The push constants of every trace stage (GLSL `Push`)."""
 assert PUSH_CONSTANTS_DTYPE.itemsize == 32
 
+TLAS_PATCH_PUSH_DTYPE = np.dtype(
+    [
+        ("instances", "<u8"),  # TLAS_INSTANCE_DTYPE[instance_count] on the device
+        ("addresses", "<u8"),  # u64 BLAS device address per group (0: no BLAS)
+        ("instance_count", "<u4"),
+        ("stride_words", "<u4"),  # TLAS_INSTANCE_DTYPE.itemsize // 4
+        ("field_word", "<u4"),  # offset of group_id // 4: the reference Vulkan reads
+        ("pad", "<u4"),
+    ]
+)
+"""The push constants of the TLAS patch compute shader (GLSL `PatchPush`)."""
+assert TLAS_PATCH_PUSH_DTYPE.itemsize == 32
+
 
 if __name__ == "__main__":
     # `python -m runtime.format --emit-c [PATH]` / `--emit-glsl [PATH]`: runtime.codegen writes

@@ -30,6 +30,7 @@ from .spirv import (  # noqa: F401  (the names this module has always offered)
     INCLUDES,
     SHADER_DIR,
     STAGES,
+    TRACE_STAGES,
     ShaderBuildError,
     compile_all,
     spirv,
@@ -43,7 +44,7 @@ if TYPE_CHECKING:
 
 STAGE_BITS = (vk.VK_SHADER_STAGE_RAYGEN_BIT_KHR, vk.VK_SHADER_STAGE_MISS_BIT_KHR,
               vk.VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR)
-"""The stage of each of STAGES."""
+"""The stage of each of TRACE_STAGES."""
 ALL_STAGES = sum(STAGE_BITS)
 SHADER_GROUPS = (
     (vk.VK_RAY_TRACING_SHADER_GROUP_TYPE_GENERAL_KHR, 0, vk.VK_SHADER_UNUSED_KHR),
@@ -89,20 +90,7 @@ class TracePipeline:
 
     def _create_modules(self) -> list[Any]:
         """One shader module per stage, from the (cached) SPIR-V."""
-        modules = []
-        for stage in STAGES:
-            code = spirv(stage)
-            words = vk.ffi.new("uint32_t[]", len(code) // 4)
-            vk.ffi.memmove(words, code, len(code))
-            self._keep.append(words)
-            info = vk.new("VkShaderModuleCreateInfo", self._keep,
-                          sType=vk.VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO,
-                          codeSize=len(code), pCode=words)
-            m = vk.ffi.new("VkShaderModule *")
-            vk.check(vk.lib.vkCreateShaderModule(self.device.device, info, vk.ffi.NULL, m),
-                     "vkCreateShaderModule")
-            modules.append(m[0])
-        return modules
+        return [shader_module(self.device, stage) for stage in TRACE_STAGES]
 
     def _create_layouts(self) -> tuple[Any, Any]:
         """The descriptor set layout (binding 0: the TLAS, for raygen) and the pipeline layout
@@ -323,6 +311,21 @@ class TracePipeline:
         vk.lib.vkDestroyDescriptorSetLayout(d, self.set_layout, vk.ffi.NULL)
         for m in self._modules:
             vk.lib.vkDestroyShaderModule(d, m, vk.ffi.NULL)
+
+
+def shader_module(device: Device, stage: str) -> Any:
+    """A VkShaderModule of `stage`'s (cached) SPIR-V; the caller destroys it."""
+    keep: list[Any] = []
+    code = spirv(stage)
+    words = vk.ffi.new("uint32_t[]", len(code) // 4)
+    vk.ffi.memmove(words, code, len(code))
+    info = vk.new("VkShaderModuleCreateInfo", keep,
+                  sType=vk.VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO,
+                  codeSize=len(code), pCode=words)
+    m = vk.ffi.new("VkShaderModule *")
+    vk.check(vk.lib.vkCreateShaderModule(device.device, info, vk.ffi.NULL, m),
+             "vkCreateShaderModule")
+    return m[0]
 
 
 def main(argv: list[str] | None = None) -> int:

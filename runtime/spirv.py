@@ -37,7 +37,11 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 SHADER_DIR = PACKAGE_DIR / "shaders"
 PACKAGED_SPV_DIR = PACKAGE_DIR / "spv"
 """Filled only in a built wheel; a checkout compiles into build/spv instead."""
-STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
+TRACE_STAGES = ("trace.rgen", "trace.rmiss", "trace.rchit")
+"""The ray tracing pipeline's stages, in its stage order."""
+PATCH_STAGE = "patch_tlas.comp"
+"""The compute shader that patches BLAS addresses into TLAS instances on the device."""
+STAGES = (*TRACE_STAGES, PATCH_STAGE)
 INCLUDES = ("common.glsl", "hscene.glsl")
 """Every file a stage `#include`s (hscene.glsl is generated from `runtime.format`): all of them
 are hashed into the SPIR-V name, so an edit to any include recompiles."""

@@ -595,12 +595,13 @@ def finish_inputs(device: Device, uploader: Uploader, source: Source,
     return result.span_s, wait_s, staging_s
 
 
-def tlas_table_memory(device: Device, buffers: dict[str, Buffer]
+def tlas_table_memory(device: Device, buffers: dict[str, Buffer], *, dma: bool = False
                       ) -> Callable[[int], np.ndarray]:
     """The `read_tables` hook that puts the TLAS instance table in host memory the upload
     needs no further host copy from: the ``instances`` buffer itself where the host reads and
     writes it at cache speed (lavapipe), else a pinned ``staging_instances`` buffer that one
-    copy command moves into a device-local ``instances`` buffer (`finish_tlas_table`).
+    copy command moves into a device-local ``instances`` buffer (`finish_tlas_table`, or
+    with `dma` a copy while the BLASes build and a patch on the device: `runtime.tlas_patch`).
 
     Why: the table is patched in place (group ids to BLAS addresses, one vectorized pass), and
     a million instances are 64 MiB: a private array and then a copy into the device's buffer
@@ -608,7 +609,7 @@ def tlas_table_memory(device: Device, buffers: dict[str, Buffer]
     usage = INPUT_USAGE | vk.VK_BUFFER_USAGE_TRANSFER_DST_BIT
 
     def allocate(nbytes: int) -> np.ndarray:
-        if not device.has_separate_memory:
+        if not device.has_separate_memory and not dma:
             buf = buffers["instances"] = device.create_buffer(nbytes, usage, host="write")
             if buf.host_cached:
                 return buf.view()[:nbytes]

@@ -505,6 +505,33 @@ def test_dma_load_builds_in_waves_as_bytes_land(device: Device, tmp_path: Path,
     dma.close()
 
 
+def test_dma_load_patches_blas_addresses_into_the_tlas_on_the_device(device: Device,
+                                                                     tmp_path: Path) -> None:
+    """Thousands of instances of five groups: the compute shader's patched table (each group
+    id replaced by its BLAS's address on the device) traces exactly as the host-patched one;
+    every instance is hit where it stands."""
+    side = 60
+    groups = [[syn.grid_mesh(1 + k, size=0.8)] for k in range(5)]
+    places = []
+    for k in range(side * side):
+        t = np.eye(4)
+        t[:3, 3] = (k % side, k // side, 0.0)
+        places.append(syn.Placement(k % 5, t))
+    scene = _write(tmp_path, "patched", syn.scene_tables(groups, places))
+    xy = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2) + 0.013
+    o = np.column_stack([xy, np.full(len(xy), 1.0)]).astype(np.float32)
+    d = np.tile([0.0, 0, -1], (len(o), 1)).astype(np.float32)
+    mapped = device.load(scene, upload="mapped")
+    dma = device.load(scene, upload="dma")
+    ref, r = mapped.trace(o, d), dma.trace(o, d)
+    assert r["hit"].all() and dma.stats["instances"] == side * side
+    for field in ("instance", "custom_index", "geometry", "primitive", "t"):
+        assert np.array_equal(r[field], ref[field]), field
+    assert np.array_equal(np.sort(r["instance"]), np.arange(side * side))
+    mapped.close()
+    dma.close()
+
+
 def test_unknown_upload_mode_is_refused(device: Device, tmp_path: Path) -> None:
     scene = _write(tmp_path, "mode", syn.scene_tables([[syn.grid_mesh(2)]], [syn.Placement(0)]))
     with pytest.raises(ValueError, match="upload='pcie'"):

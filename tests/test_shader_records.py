@@ -27,6 +27,7 @@ RECORDS = {
     "Ray": fmt.RAY_RECORD_DTYPE,
     "Hit": fmt.HIT_RECORD_DTYPE,
     "Push": fmt.PUSH_CONSTANTS_DTYPE,
+    "PatchPush": fmt.TLAS_PATCH_PUSH_DTYPE,
 }
 ARRAY_RECORDS = ("GeometryInfo", "Ray", "Hit")
 """Records the host writes or reads as arrays through a buffer reference (std430 stride)."""
@@ -68,7 +69,7 @@ def std430_layout(members: list[tuple[str, str]]) -> tuple[list[tuple[str, int, 
 
 def _source(shader_dir: Path) -> str:
     text = "\n".join(p.read_text(encoding="utf-8") for p in sorted(shader_dir.iterdir())
-                     if p.suffix in (".glsl", ".rgen", ".rchit", ".rmiss"))
+                     if p.suffix in (".glsl", ".rgen", ".rchit", ".rmiss", ".comp"))
     text = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
     return re.sub(r"//[^\n]*", " ", text)
 
@@ -203,6 +204,8 @@ MUTATIONS = {
     "vec3 moved after pad": ("    vec3 normal;\n    float pad;", "    float pad;\n    vec3 normal;",
                              "Hit"),
     "wider push member": ("    uint count;", "    uvec2 count;", "Push"),
+    "patch push reordered": ("    uint stride_words;", "    uint field_word;\n    uint stride_words;",
+                             "PatchPush"),
     "vertex stride": ("VERTEX_FLOATS = 14u", "VERTEX_FLOATS = 16u", "VERTEX_FLOATS"),
     "normal offset": ("VERTEX_NORMAL = 3u", "VERTEX_NORMAL = 4u", "VERTEX_NORMAL"),
     "std140 reference": ("buffer_reference, std430, buffer_reference_align = 8",
