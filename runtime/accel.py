@@ -8,8 +8,13 @@ the phases below, each a function whose docstring states what it needs and promi
 2. `plan_builds`, `allocate_blas`, `build_blas`: one batched BLAS build with one scratch
    buffer (`compact_blas` then copies them into compacted storage where that pays);
 3. `write_geometry_info`: the record per geometry the closest-hit shader reads;
-4. `write_tlas_instances`: the file's TLAS instances with each BLAS address patched in;
+4. `write_tlas_instances`: the file's TLAS instances with each BLAS address patched in (on
+   the host; a DMA load copies the table while the BLASes build and patches it on the device
+   instead, `patch_on_device`);
 5. `build_tlas`.
+
+A DMA load (`BuildOptions.upload`) overlaps phase 2's build with the upload: waves of BLASes
+(`plan_waves`) are submitted as the bytes they read land (`build_blas_waves`).
 
 Why this shape: a driver builds many BLASes in one vkCmdBuildAccelerationStructuresKHR call far
 faster than one call each (it can overlap them), and one scratch buffer reused by every batch
