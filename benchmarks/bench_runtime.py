@@ -2,12 +2,20 @@
 
 Measured on whatever `runtime.Device()` picks (HIMALAYA_DEVICE=lavapipe|gpu overrides):
 
-* upload GiB/s: vertex + index bytes over the host copy's own span (preadv from the file into
-  mapped buffer memory on worker threads, each chunk checked as it lands: indices against their
-  mesh, vertices finite, and the CRC-32 where `runtime.open` verified it; 1 and N threads);
-* BLAS M triangles/s: triangles over the one batched build submission (submit to fence);
-* TLAS M instances/s: instances over the TLAS build submission, plus the host patch time;
+* upload GiB/s: vertex + index bytes over the host copy's own span (preadv from the file on
+  worker threads, each chunk checked as it lands: indices against their mesh, vertices finite,
+  and the CRC-32 where `runtime.open` verified it; 1 and N threads), "mapped" (into mapped
+  buffer memory) and "dma" (into pinned slots that copy commands move to device memory);
+* BLAS M triangles/s: triangles over the build submissions (submit to fence; a DMA load's
+  waves start while the upload runs, so theirs includes the upload's tail);
+* TLAS M instances/s: instances over the TLAS build submission; the 1M-instance load end to end
+  (best of three), its table read and check, and its patch (host or device);
+* a 64M-triangle scene on a GPU: batches under the default scratch budget, the scratch peak,
+  BLAS bytes before and after compaction, per-phase times;
 * trace M rays/s: one dispatch of a camera's rays (submit to fence), and the whole `trace` call;
+* load / (raw DMA + raw build): the whole `device.load` over a raw copy command of its vertex
+  and index bytes from pinned memory plus the build submissions of a mapped load (which builds
+  after its whole upload), in the same run;
 * load / raw build: the whole `device.load` over the two build submissions (goal <= 1.25), warm
   (the device's pooled scratch/build storage reused), cold (pool released first), with the
   CRCs verified again on the copy (a scene opened with `verify_checksums=True`), and from
@@ -196,6 +204,9 @@ def run(out_dir: Path, quick: bool) -> dict:
             # forced COMPACT copies: shows their cost where they save nothing (lavapipe)
             "compacted": {"fast_build": False, "compact": True, "compact_below": 2.0},
             "default": {},
+            # the host writes device memory through a mapping: the build waits for the whole
+            # upload, so its build time is the raw build rate the default's waves compare to
+            "mapped": {"upload": "mapped"},
         }
         result["variants"] = {name: _load_and_trace(device, terrain, rays, **opts)
                               for name, opts in variants.items()}
@@ -244,7 +255,8 @@ def run(out_dir: Path, quick: bool) -> dict:
     device.close()
     main = result["variants"]["default"]
     forced = result["variants"]["compacted"]
-    dma_plus_build = result["raw_dma_s"] + main["stats"]["times"]["raw_build_s"]
+    raw_build_s = result["variants"]["mapped"]["stats"]["times"]["raw_build_s"]
+    dma_plus_build = result["raw_dma_s"] + raw_build_s
     result["headline"] = {
         "device": result["device"],
         "triangles": main["stats"]["triangles"],
@@ -258,6 +270,10 @@ def run(out_dir: Path, quick: bool) -> dict:
         "raw_dma_gib_per_s": (main["stats"]["vertex_bytes"] + main["stats"]["index_bytes"])
         / max(result["raw_dma_s"], 1e-9) / 2**30,
         "load_over_dma_plus_build": main["stats"]["times"]["total_s"] / dma_plus_build,
+        "raw_build_ms_mapped_load": raw_build_s * 1e3,
+        "build_waves": main["stats"]["build_waves"],
+        "blas_mtris_per_s_mapped":
+            result["variants"]["mapped"]["blas_mtris_per_s"],
         "tlas_1m_load_ms": result["tlas"]["load_total_s"] * 1e3,
         "load_over_raw_build_cold": result["variants"]["default_cold"]["load_over_raw_build"],
         "load_over_raw_build_checksums":
