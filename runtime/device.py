@@ -546,8 +546,10 @@ class Device:
 
         Options (see `runtime.accel.BuildOptions`): ``fast_build`` (PREFER_FAST_BUILD instead of
         PREFER_FAST_TRACE), ``compact`` (default True), ``scratch_budget`` (bytes, default
-        256 MiB), ``upload_threads`` (0: a few per core). Whatever the scene, every table,
-        index and vertex it uploads is checked as it is copied (`runtime.upload`).
+        256 MiB), ``upload_threads`` (0: a few per core), ``upload`` ("auto", "dma" or
+        "mapped": how the bytes reach device memory). Whatever the scene, every table, index
+        and vertex it uploads is checked as it is copied (`runtime.upload`), in memory only
+        this process writes, before the device reads it.
         """
         if self._closed:
             raise DeviceError("device is closed")
