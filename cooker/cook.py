@@ -136,6 +136,7 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
         if output_path is not None:
             _check_output(output_path, doc)
         reader = AccessorReader(doc)
+        inputs = hash_inputs(doc)
     with timer.stage("traverse"):
         placements, traversal_stats = traverse(doc, reader, options.scene)
     if traversal_stats.scene is None:
@@ -148,6 +149,8 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
             or options.fixups.normals == "flat", meshes=referenced)
         source_meshes, placements, morph_stats = pose_meshes(doc, reader, source_meshes,
                                                              placements)
+        del reader  # its decoded accessors live on only where a primitive holds them
+        _drop_input_bytes(doc)
 
     with timer.stage("fixups"):
         fixup_stats = apply_fixups(source_meshes, options.fixups, progress=options.progress)
@@ -204,7 +207,8 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
     flags = int(fmt.HeaderFlags.MORTON_ORDER) if options.order == "morton" else 0
     with timer.stage("write"):
         data = out.finish(section_tables, flags=flags,
-                          input_hash=input_hash(doc, options, deduplicated))
+                          input_hash=input_hash(doc, options, deduplicated,
+                                                 inputs=inputs))
         del out
         if output_path is not None:
             try:
@@ -266,6 +270,17 @@ def _bounded_metadata(doc: Document, metadata: dict[str, Any]) -> np.ndarray:
     return encoded
 
 
+def _drop_input_bytes(doc: Document) -> None:
+    """Let the asset's bytes and buffers go once every accessor the cook reads is decoded.
+
+    Why: a GLB and its buffers are about the size of the file the cook writes (0.7x for an
+    indexed mesh), and nothing after ingest and morph posing reads them (the input hash is
+    taken at load, `hash_inputs`); held to the end they sat under every later stage's peak.
+    """
+    doc.buffers = []
+    doc.source_bytes = b""
+
+
 def _check_output(output_path: str | os.PathLike[str], doc: Document) -> None:
     """Refuse an unusable output before the work: the source, a buffer, a directory, ..."""
     try:
@@ -297,8 +312,20 @@ def share_record(stats: ShareStats, options: ShareOptions) -> dict[str, Any]:
     return {}
 
 
-def input_hash(doc: Document, options: CookOptions, deduplicated: bool = False) -> bytes:
+def input_hash(doc: Document, options: CookOptions, deduplicated: bool = False, *,
+               inputs: Any = None) -> bytes:
     """SHA-256 over every input byte (the glTF/GLB and each buffer) and the recorded options.
+
+    `inputs` is `hash_inputs(doc)` taken earlier (the cook takes it at load and then lets the
+    bytes go); without it the document's bytes are hashed now.
+    """
+    h = (hash_inputs(doc) if inputs is None else inputs).copy()
+    h.update(json.dumps(options.recorded(deduplicated), sort_keys=True).encode())
+    return h.digest()
+
+
+def hash_inputs(doc: Document) -> Any:
+    """The input hash's SHA-256 state over every input byte, before the options are added.
 
     Each byte is hashed once: a GLB's BIN chunk and data-URI buffers are already part of
     ``source_bytes``, so only buffers read from their own files are added.
@@ -309,8 +336,7 @@ def input_hash(doc: Document, options: CookOptions, deduplicated: bool = False) 
     for part in (doc.source_bytes, *external):
         h.update(len(part).to_bytes(8, "little"))
         h.update(part)
-    h.update(json.dumps(options.recorded(deduplicated), sort_keys=True).encode())
-    return h.digest()
+    return h
 
 
 @dataclass
@@ -346,6 +372,8 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
                                        out.vertex_stats)
                 if group != src.mesh:
                     out.vertex_stats.records[-1]["group"] = group
+                primitive = src.primitive
+                del src  # its attributes are packed: only `built` holds what the weld reads
             with timer.stage("weld"):
                 wstats.input_vertices += built.input_vertices
                 verts, tri, dropped = (drop_collapsed(built.vertices, built.triangles)
@@ -358,7 +386,7 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
                 if options.order == "morton" and tri.shape[0] > 1:
                     tri = tri[triangle_order(verts["position"], tri)]
                     verts, tri = compact_first_use(verts, tri)
-            out.mesh_rows.append(mesh_row(group, src.primitive, mat, verts, tri))
+            out.mesh_rows.append(mesh_row(group, primitive, mat, verts, tri))
             out.vertices.append(verts)
             out.indices.append(tri.astype(np.uint32).reshape(-1))
         out.mesh_base.append(len(out.mesh_rows))
