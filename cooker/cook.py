@@ -146,7 +146,8 @@ def cook(input_path: str | os.PathLike[str], output_path: str | os.PathLike[str]
     with timer.stage("ingest"):
         source_meshes, ingest_stats = ingest(
             doc, reader, unweld_all=options.vertex.tangents == "always"
-            or options.fixups.normals == "flat", meshes=referenced)
+            or options.fixups.normals == "flat", meshes=referenced,
+            tangents=options.vertex.tangents, tangent_method=options.vertex.tangent_method)
         source_meshes, placements, morph_stats = pose_meshes(doc, reader, source_meshes,
                                                              placements)
         del reader  # its decoded accessors live on only where a primitive holds them

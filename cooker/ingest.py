@@ -30,13 +30,19 @@ from .triangulate import TRIANGLE_MODES, TRIANGLES, triangle_list
 ATTRIBUTE_WIDTHS = {"POSITION": 3, "NORMAL": 3, "TANGENT": 4, "TEXCOORD_0": 2, "TEXCOORD_1": 2}
 
 # Peak resident bytes of one primitive's cook (decode, vertices, weld, order, its share of the
-# tables and the file), measured on 10^6-triangle grids: ~180 per triangle corner when the
-# primitive is unwelded for flat normals, ~180 more per corner for MikkTSpace, ~300 per vertex
-# and ~130 per triangle when it keeps its vertices. Summed over primitives: an upper bound.
+# tables and the file) above the interpreter's, from declared counts. Fitted on tori of 10^6 and
+# 4x10^6 triangles, indexed (a vertex per 2 triangles) and as a triangle soup (3 vertices per
+# triangle), each term rounded up by 15% or more: kept vertices ~120 bytes per vertex plus
+# ~123 per triangle; unwelded (flat normals) ~156 per corner; MikkTSpace ~160 per corner with its
+# unwelding, the fast method ~310 (scipy.sparse). Summed over primitives: an upper bound that
+# `tests/test_cook_memory.py` checks against the measured peak.
+PLAN_VERTEX_BYTES = 150
+TRIANGLE_BYTES = 150
 CORNER_BYTES = 180
-TANGENT_CORNER_BYTES = 180
+TANGENT_CORNER_BYTES = {"mikktspace": 40, "fast": 180}
+"""Bytes per corner over `CORNER_BYTES` that generating tangents adds, by method."""
 VERTEX_BYTES = 300
-TRIANGLE_BYTES = 130
+"""A posed vertex and its share of triangles (`cooker.morph` charges each morph pose this)."""
 PRIMITIVE_BYTES = 4096  # records, stats and array headers of a primitive of any size
 
 
@@ -82,7 +88,8 @@ PrimitiveErrorHandler = Callable[[str, CookError], None]
 
 
 def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandler | None = None,
-           *, unweld_all: bool = False, meshes: Collection[int] | None = None
+           *, unweld_all: bool = False, meshes: Collection[int] | None = None,
+           tangents: str = "auto", tangent_method: str | None = None
            ) -> tuple[list[list[SourcePrimitive]], IngestStats]:
     """All primitives of all meshes, grouped per glTF mesh, in source order.
 
@@ -92,12 +99,13 @@ def ingest(doc: Document, reader: AccessorReader, on_error: PrimitiveErrorHandle
     unweld and generate tangents for every primitive (flat normals, `--tangents always`): the
     memory estimate then counts corners everywhere. `meshes` (None: all) names the meshes to
     read: the others are neither charged nor decoded and come back with no primitives (a mesh
-    no node of the cooked scene places).
+    no node of the cooked scene places). `tangents` (the cook's `--tangents`) says where the
+    estimate charges generated tangents, `tangent_method` (None: the costlier) at what cost.
     """
     stats = IngestStats()
     n_materials = len(doc.gltf.materials or [])
     wanted = None if meshes is None else frozenset(meshes)
-    charge_plan(doc, reader, unweld_all, wanted)
+    charge_plan(doc, reader, unweld_all, wanted, tangents, tangent_method)
     out: list[list[SourcePrimitive]] = []
     for m, mesh in enumerate(doc.gltf.meshes or []):
         prims: list[SourcePrimitive] = []
@@ -134,7 +142,8 @@ def primitive_pointer(mesh: int, primitive: int) -> str:
 
 
 def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False,
-                meshes: Collection[int] | None = None) -> None:
+                meshes: Collection[int] | None = None, tangents: str = "auto",
+                tangent_method: str | None = None) -> None:
     """Charge every primitive's estimated cook to the budget before anything is decoded.
 
     Once per document and primitive: `validate` charges it before decoding every accessor and
@@ -146,7 +155,8 @@ def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False,
             continue
         for p, prim in enumerate(mesh.primitives or []):
             try:
-                cost = plan_bytes(reader, m, p, prim, materials, unweld_all)
+                cost = plan_bytes(reader, m, p, prim, materials, unweld_all, tangents,
+                                  tangent_method)
             except CookError:
                 continue  # an unreadable count: read_primitive reports it with its context
             doc.budget.charge_once(("primitive", m, p), cost, primitive_pointer(m, p),
@@ -154,8 +164,13 @@ def charge_plan(doc: Document, reader: AccessorReader, unweld_all: bool = False,
 
 
 def plan_bytes(reader: AccessorReader, m: int, p: int, prim: Any, materials: list[Any],
-               unweld_all: bool) -> int:
-    """Estimated peak bytes of one primitive's cook, from declared counts only (no decode)."""
+               unweld_all: bool, tangents: str = "auto", tangent_method: str | None = None
+               ) -> int:
+    """Estimated peak bytes of one primitive's cook, from declared counts only (no decode).
+
+    Tangents are charged where `tangents` (auto, always, never) may generate them: with
+    "auto", for a normal-mapped material without TANGENT or on an unwelded cook; at what
+    `tangent_method` needs per corner (None: the costlier method)."""
     ptr = primitive_pointer(m, p)
     attrs = prim.attributes if isinstance(prim.attributes, dict) else vars(prim.attributes)
     if attrs.get("POSITION") is None:
@@ -167,12 +182,15 @@ def plan_bytes(reader: AccessorReader, m: int, p: int, prim: Any, materials: lis
     triangles = {TRIANGLES: n_idx // 3, 5: max(n_idx - 2, 0), 6: max(n_idx - 2, 0)}.get(mode, 0)
     material = materials[prim.material] if type(prim.material) is int and (
         0 <= prim.material < len(materials)) else None
-    needs_tangents = unweld_all or (material is not None and material.normalTexture is not None
-                                    and attrs.get("TANGENT") is None)
-    cost = PRIMITIVE_BYTES + VERTEX_BYTES * vertices
+    needs_tangents = {"always": True, "never": False}.get(tangents, unweld_all or (
+        material is not None and material.normalTexture is not None
+        and attrs.get("TANGENT") is None))
+    cost = PRIMITIVE_BYTES + PLAN_VERTEX_BYTES * vertices
     if unweld_all or needs_tangents or attrs.get("NORMAL") is None:
         corners = 3 * triangles
-        return cost + corners * (CORNER_BYTES + (TANGENT_CORNER_BYTES if needs_tangents else 0))
+        tangent = max(TANGENT_CORNER_BYTES.values()) if tangent_method is None else \
+            TANGENT_CORNER_BYTES[tangent_method]
+        return cost + corners * (CORNER_BYTES + (tangent if needs_tangents else 0))
     return cost + TRIANGLE_BYTES * triangles
 
 

@@ -1,51 +1,119 @@
-"""Peak resident memory of a cook against the size of the file it writes.
+"""Peak resident memory of a cook against the size of the file it writes, and the estimate that
+`--max-memory` charges against that peak.
 
 The bound is a fixed allowance (the interpreter, numpy, numba and the compiled kernels: the peak
-of a cook whose file is a few hundred KB, measured here in the same way) plus a multiple of the
-output. The factor is the one the cook meets today with room for noise; the streaming goal is
-`TARGET_FACTOR` (the remaining gap is the MikkTSpace stage's own per-corner working set).
+of a cook whose file is a few hundred KB, measured here in the same way and with the same
+tangent option) plus a multiple of the output. A cook that generates no tangent meets the goal,
+`TARGET_FACTOR`; one with MikkTSpace tangents is still held up by that stage's own per-corner
+working set, hence its looser `GUARD_FACTOR`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmarks.bench_tangents import mirrored_torus, write_torus_glb
+from cooker.accessors import AccessorReader
+from cooker.gltf_io import Limits, load
+from cooker.ingest import charge_plan
+from cooker.scene_graph import traverse
 from tests.support.peak_memory import cook_measured
 
 GUARD_FACTOR = 16
-"""Peak above the fixed allowance, in multiples of the output: today ~12.5x at 200k triangles
-(it was ~27x before the cook stopped building a 56-byte record per corner and copying the
-geometry four times on the way to the file)."""
+"""Peak above the fixed allowance, in multiples of the output, of a cook generating MikkTSpace
+tangents: ~12x at 200k triangles (~27x before the cook stopped building a 56-byte record per
+corner and copying the geometry four times on the way to the file)."""
 TARGET_FACTOR = 4
+NO_TANGENT_FACTOR = 5
+"""The same for a cook that generates no tangent, at 1M triangles: ~4.6x (7.8x while the asset's
+bytes and every decoded accessor were held to the end of the cook)."""
 NOISE_BYTES = 24 << 20
 """Allocator and page-granularity slack between two processes doing the same imports."""
 
 
 @pytest.fixture(scope="module")
-def fixed_allowance(tmp_path_factory: pytest.TempPathFactory) -> int:
-    """Peak of a 10k-triangle cook with generated tangents: every library the big cook loads."""
+def fixed_allowance(tmp_path_factory: pytest.TempPathFactory) -> dict[str, int]:
+    """Peak of a 10k-triangle cook per tangent option: every library the big cook loads (the
+    tangent methods bring numba's kernels and scipy)."""
     folder = tmp_path_factory.mktemp("small")
     src = write_torus_glb(folder / "small.glb", mirrored_torus(10_000))
-    run, report = cook_measured(src, folder / "small.hscene")
-    assert report["file_bytes"] < 1 << 20
-    return run.peak_bytes
+    out = {}
+    for tangents in ("always", "never"):
+        run, report = cook_measured(src, folder / "small.hscene", tangents)
+        assert report["file_bytes"] < 1 << 20
+        out[tangents] = run.peak_bytes
+    return out
+
+
+def _excess(tmp_path: Path, torus: tuple, tangents: str, allowance: dict[str, int]
+            ) -> tuple[int, int, Path]:
+    """(peak above the fixed allowance, file bytes, source) of one measured cook."""
+    src = write_torus_glb(tmp_path / "torus.glb", torus)
+    run, report = cook_measured(src, tmp_path / "torus.hscene", tangents)
+    out = report["file_bytes"]
+    assert out == (tmp_path / "torus.hscene").stat().st_size
+    return run.peak_bytes - allowance[tangents], out, src
 
 
 def test_generated_tangent_cook_peak_stays_within_a_multiple_of_its_output(
-        tmp_path: Path, fixed_allowance: int) -> None:
-    src = write_torus_glb(tmp_path / "torus.glb", mirrored_torus(200_000))
-    run, report = cook_measured(src, tmp_path / "torus.hscene")
-    out = report["file_bytes"]
-    assert out == (tmp_path / "torus.hscene").stat().st_size
-    excess = run.peak_bytes - fixed_allowance
+        tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
+    excess, out, _ = _excess(tmp_path, mirrored_torus(200_000), "always", fixed_allowance)
     assert excess <= GUARD_FACTOR * out + NOISE_BYTES, (
-        f"peak {run.peak_bytes >> 20} MiB = allowance {fixed_allowance >> 20} MiB + "
-        f"{excess / out:.1f}x the {out >> 20} MiB file (guard {GUARD_FACTOR}x, "
-        f"goal {TARGET_FACTOR}x)")
-    assert fixed_allowance <= 256 << 20, f"fixed allowance {fixed_allowance >> 20} MiB"
+        f"peak = allowance + {excess / out:.1f}x the {out >> 20} MiB file (guard "
+        f"{GUARD_FACTOR}x, goal {TARGET_FACTOR}x)")
+    assert fixed_allowance["always"] <= 256 << 20, (
+        f"fixed allowance {fixed_allowance['always'] >> 20} MiB")
+
+
+def test_cook_without_generated_tangents_peaks_near_four_times_its_output(
+        tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
+    """The stages outside MikkTSpace: decode, vertices, weld, order, tables and the file."""
+    excess, out, _ = _excess(tmp_path, mirrored_torus(1_000_000), "never", fixed_allowance)
+    assert excess <= NO_TANGENT_FACTOR * out + NOISE_BYTES, (
+        f"peak = allowance + {excess / out:.1f}x the {out >> 20} MiB file (bound "
+        f"{NO_TANGENT_FACTOR}x, goal {TARGET_FACTOR}x)")
+
+
+def _estimate(source: Path, tangents: str) -> int:
+    """What a default cook of `source` charges to `--max-memory` before decoding anything: the
+    file, the JSON parse, the buffers, the placements and every primitive's planned cook."""
+    doc = load(source, Limits(max_memory=1 << 50))
+    reader = AccessorReader(doc)
+    traverse(doc, reader, None)
+    charge_plan(doc, reader, unweld_all=tangents == "always", tangents=tangents,
+                tangent_method="mikktspace")
+    assert doc.budget is not None
+    return doc.budget.used
+
+
+def _soup(torus: tuple) -> tuple:
+    """The torus with a vertex per corner: the per-vertex terms of the estimate at their worst."""
+    pos, nrm, uv, tris = torus
+    t = tris.reshape(-1)
+    return pos[t], nrm[t], uv[t], np.arange(t.size, dtype=np.uint32).reshape(-1, 3)
+
+
+@pytest.mark.parametrize(("triangles", "shape", "tangents"), [
+    (200_000, "indexed", "always"), (200_000, "soup", "always"), (1_000_000, "indexed", "never"),
+])
+def test_memory_estimate_is_never_below_the_measured_peak(
+        tmp_path: Path, fixed_allowance: dict[str, int], triangles: int, shape: str,
+        tangents: str) -> None:
+    torus = mirrored_torus(triangles)
+    excess, _, src = _excess(tmp_path, _soup(torus) if shape == "soup" else torus, tangents,
+                             fixed_allowance)
+    estimate = _estimate(src, tangents)
+    assert estimate >= excess, f"estimate {estimate >> 20} MiB < measured {excess >> 20} MiB"
+
+
+def test_default_memory_budget_admits_a_4m_triangle_tangent_cook(tmp_path: Path) -> None:
+    """Measured: ~2.0 GiB resident for a 152 MiB file; the estimate was once 2x that, over the
+    default 4 GiB."""
+    src = write_torus_glb(tmp_path / "torus.glb", mirrored_torus(4_000_000))
+    assert _estimate(src, "always") <= Limits().max_memory
 
 
 def test_memory_probe_sees_the_peak_of_the_cook_process_not_its_own(tmp_path: Path) -> None:
