@@ -36,6 +36,23 @@ TYPE_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT
 INDEX_COMPONENT_TYPES = (5121, 5123, 5125)
 
 
+_BLOCK = 1 << 16
+"""Elements per block of a float64 temporary: no float64 copy of a whole accessor is made."""
+
+
+def _normalized_floats(raw: np.ndarray) -> np.ndarray:
+    """Normalized integers as float32 by the glTF rule, in float64 a block of rows at a time
+    (the same rounding as one whole-array pass, without its 8 bytes per component)."""
+    bits = raw.dtype.itemsize * 8
+    signed = raw.dtype.kind == "i"
+    scale = float((1 << (bits - 1)) - 1) if signed else float((1 << bits) - 1)
+    out = np.empty(raw.shape, dtype=np.float32)
+    for lo in range(0, raw.shape[0], _BLOCK):
+        block = raw[lo:lo + _BLOCK] / scale
+        out[lo:lo + _BLOCK] = np.maximum(block, -1.0) if signed else block
+    return out
+
+
 def _int_field(doc: Document, value: object, pointer: str, *, default: int | None = None,
                minimum: int = 0) -> int:
     if value is None and default is not None:
@@ -101,17 +118,9 @@ class AccessorReader:
         if raw.dtype == np.float32:
             return raw
         if index not in self._floats:
-            # float64 temporaries, then the float32 result
+            # float64 temporaries (a block at a time), then the float32 result
             self.decoded.charge(raw.size * 12, f"/accessors/{index}", "converting the accessor")
-            if acc.normalized:
-                bits = raw.dtype.itemsize * 8
-                if raw.dtype.kind == "i":
-                    out = np.maximum(raw / float((1 << (bits - 1)) - 1), -1.0)
-                else:
-                    out = raw / float((1 << bits) - 1)
-                out = out.astype(np.float32)
-            else:
-                out = raw.astype(np.float32)
+            out = _normalized_floats(raw) if acc.normalized else raw.astype(np.float32)
             out.flags.writeable = False
             self._floats[index] = out
         return self._floats[index]

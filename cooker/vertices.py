@@ -279,6 +279,19 @@ def _source_tangents(tangents: np.ndarray, normals: np.ndarray
     orthonormal fallback of `cooker.basis` (w = +1), as a zero tangent always did. w is
     snapped to its sign (NaN: +1).
     """
+    out = np.empty((tangents.shape[0], 4), dtype=np.float32)
+    projected = fell_back = 0
+    for lo in range(0, tangents.shape[0], _BLOCK):  # float64 a block of rows at a time
+        block = slice(lo, lo + _BLOCK)
+        p, f = _source_tangent_block(tangents[block], normals[block], out[block])
+        projected += p
+        fell_back += f
+    return out, projected, fell_back
+
+
+def _source_tangent_block(tangents: np.ndarray, normals: np.ndarray, out: np.ndarray
+                          ) -> tuple[int, int]:
+    """`_source_tangents` of a block of rows, written into `out`: (projected, fell back)."""
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         xyz = tangents[:, :3].astype(np.float64)
         length = np.linalg.norm(xyz, axis=1)
@@ -294,9 +307,8 @@ def _source_tangents(tangents: np.ndarray, normals: np.ndarray
         unit[skewed] = projected / np.where(usable, plen, 1.0)[:, None]
     fallback = ~ok
     fallback[np.flatnonzero(skewed)[~usable]] = True
-    out = np.empty((tangents.shape[0], 4), dtype=np.float32)
     out[:, :3] = unit.astype(np.float32)
     out[:, 3] = np.where(tangents[:, 3] < 0.0, -1.0, 1.0)
     if fallback.any():
         out[fallback] = orthonormal_tangents(normals[fallback])
-    return out, int(np.count_nonzero(skewed & ~fallback)), int(np.count_nonzero(fallback))
+    return int(np.count_nonzero(skewed & ~fallback)), int(np.count_nonzero(fallback))
