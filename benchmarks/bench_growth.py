@@ -5,7 +5,9 @@ Cases: the mirrored-uv torus of `bench_tangents` (one normal-mapped primitive) a
 generated tangents (`--tangents always`) in a fresh child process per size
 (`tests.support.peak_memory`): per-stage seconds, the process's peak resident bytes at the end
 of each stage (ru_maxrss is monotonic, so a stage's number is the peak up to it) and the whole
-child's peak as RUSAGE_CHILDREN reports it. The peers, `gltf-transform tangents` and `gltfpack
+child's peak as RUSAGE_CHILDREN reports it; and the same torus cooked with `--tangents never`
+(every stage but MikkTSpace: the streaming target of at most 4x the output plus a fixed
+allowance is charted against it). The peers, `gltf-transform tangents` and `gltfpack
 -noq -gt` (npm packages installed under build/ when absent; skipped where npm fails), are run
 on the same files and measured the same way. The fitted exponent is the slope of log(seconds)
 and log(peak bytes above the 10k cook's) against log(triangles), over 100k and up.
@@ -49,6 +51,10 @@ def _row(n: int, work: Path, peers: dict[str, Path]) -> dict[str, Any]:
                                seconds=run.seconds, peak_bytes=run.peak_bytes,
                                stage_seconds=probe["seconds"], stage_peak_bytes=probe["peak_bytes"],
                                peak_over_output=run.peak_bytes / probe["file_bytes"])
+    run, probe = cook_measured(src, work / f"torus{n}.hscene", tangents="never", cwd=REPO_ROOT)
+    row["no_tangents"] = dict(seconds=run.seconds, peak_bytes=run.peak_bytes,
+                              file_bytes=probe["file_bytes"],
+                              peak_over_output=run.peak_bytes / probe["file_bytes"])
     for tool, exe in peers.items():
         try:
             r = run_measured([str(exe), *_peer_args(tool, src, work)], timeout=PEER_TIMEOUT)
@@ -76,6 +82,9 @@ def _exponents(rows: list[dict[str, Any]], peers: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {
         "ours_seconds": _exponent(rows, lambda r: r["seconds"]),
         "ours_peak_above_fixed": _exponent(rows, lambda r: r["peak_bytes"] - base),
+        "no_tangents_seconds": _exponent(rows, lambda r: r["no_tangents"]["seconds"]),
+        "no_tangents_peak_above_fixed": _exponent(
+            rows, lambda r: r["no_tangents"]["peak_bytes"] - rows[0]["no_tangents"]["peak_bytes"]),
         "stages_seconds": {s: _exponent(rows, lambda r, s=s: r["stage_seconds"].get(s))
                            for s in rows[0]["stage_seconds"]} if rows else {},
     }
@@ -103,6 +112,9 @@ def _chart(rows: list[dict[str, Any]], peers: list[str], path: Path) -> None:
     ax_t.plot(n, [r["seconds"] for r in rows], "k-o", label="whole cook (child wall)")
     ax_m.plot(n, [r["peak_bytes"] / 2**20 for r in rows], "k-o", label="whole cook")
     ax_m.plot(n, [r["file_bytes"] / 2**20 for r in rows], "k:", label="output file")
+    ax_t.plot(n, [r["no_tangents"]["seconds"] for r in rows], "b-D", label="--tangents never")
+    ax_m.plot(n, [r["no_tangents"]["peak_bytes"] / 2**20 for r in rows], "b-D",
+              label="--tangents never")
     for tool, style in zip(peers, ("r-s", "g-^"), strict=False):
         pts = [(r["triangles"], r[tool]) for r in rows if tool in r]
         if pts:
@@ -112,7 +124,7 @@ def _chart(rows: list[dict[str, Any]], peers: list[str], path: Path) -> None:
     for ax, label in ((ax_t, "seconds"), (ax_m, "peak resident MiB")):
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("triangles (mirrored-uv torus, --tangents always)")
+        ax.set_xlabel("triangles (mirrored-uv torus, --tangents always unless named)")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
@@ -132,7 +144,9 @@ def run(out_dir: Path, quick: bool) -> dict:
     for n in QUICK_SIZES if quick else SIZES:
         rows.append(_row(n, work, peers))
         print(f"  {n} triangles: {rows[-1]['seconds']:.1f} s, "
-              f"{rows[-1]['peak_bytes'] >> 20} MiB", flush=True)
+              f"{rows[-1]['peak_bytes'] >> 20} MiB; --tangents never "
+              f"{rows[-1]['no_tangents']['seconds']:.1f} s, "
+              f"{rows[-1]['no_tangents']['peak_bytes'] >> 20} MiB", flush=True)
     shutil.rmtree(work, ignore_errors=True)
     result = dict(case="mirrored-uv torus, --tangents always", rows=rows,
                   exponents=_exponents(rows, list(peers)), peers=list(peers))
@@ -141,4 +155,5 @@ def run(out_dir: Path, quick: bool) -> dict:
         _chart(rows, list(peers), out_dir / "growth.png")
     return dict(exponents=result["exponents"],
                 largest=dict(triangles=rows[-1]["triangles"], seconds=rows[-1]["seconds"],
-                             peak_over_output=rows[-1]["peak_over_output"]) if rows else None)
+                             peak_over_output=rows[-1]["peak_over_output"],
+                             no_tangents=rows[-1]["no_tangents"]) if rows else None)
