@@ -58,12 +58,16 @@ def _excess(tmp_path: Path, torus: tuple, tangents: str, allowance: dict[str, in
     return run.peak_bytes - allowance[tangents], out, src
 
 
+def _assert_within(excess: int, out: int, factor: int) -> None:
+    assert excess <= factor * out + NOISE_BYTES, (
+        f"peak = allowance + {excess / out:.1f}x the {out >> 20} MiB file (bound {factor}x, "
+        f"goal {TARGET_FACTOR}x)")
+
+
 def test_generated_tangent_cook_peak_stays_within_a_multiple_of_its_output(
         tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
     excess, out, _ = _excess(tmp_path, mirrored_torus(200_000), "always", fixed_allowance)
-    assert excess <= GUARD_FACTOR * out + NOISE_BYTES, (
-        f"peak = allowance + {excess / out:.1f}x the {out >> 20} MiB file (guard "
-        f"{GUARD_FACTOR}x, goal {TARGET_FACTOR}x)")
+    _assert_within(excess, out, GUARD_FACTOR)
     assert fixed_allowance["always"] <= 256 << 20, (
         f"fixed allowance {fixed_allowance['always'] >> 20} MiB")
 
@@ -72,9 +76,7 @@ def test_cook_without_generated_tangents_peaks_near_four_times_its_output(
         tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
     """The stages outside MikkTSpace: decode, vertices, weld, order, tables and the file."""
     excess, out, _ = _excess(tmp_path, mirrored_torus(1_000_000), "never", fixed_allowance)
-    assert excess <= NO_TANGENT_FACTOR * out + NOISE_BYTES, (
-        f"peak = allowance + {excess / out:.1f}x the {out >> 20} MiB file (bound "
-        f"{NO_TANGENT_FACTOR}x, goal {TARGET_FACTOR}x)")
+    _assert_within(excess, out, NO_TANGENT_FACTOR)
 
 
 def _estimate(source: Path, tangents: str) -> int:
