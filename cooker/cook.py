@@ -390,6 +390,7 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
             out.mesh_rows.append(mesh_row(group, primitive, mat, verts, tri))
             out.vertices.append(verts)
             out.indices.append(tri.astype(np.uint32).reshape(-1))
+            del verts, tri  # the int64 triangles, not under the next primitive's weld
         out.mesh_base.append(len(out.mesh_rows))
     return out
 
