@@ -20,6 +20,7 @@ from cooker.accessors import AccessorReader
 from cooker.gltf_io import Limits, load
 from cooker.ingest import charge_plan
 from cooker.scene_graph import traverse
+from tests.support.gltf import GltfBuilder
 from tests.support.peak_memory import cook_measured
 
 GUARD_FACTOR = 16
@@ -30,6 +31,10 @@ TARGET_FACTOR = 4
 NO_TANGENT_FACTOR = 5
 """The same for a cook that generates no tangent, at 1M triangles: ~4.6x (7.8x while the asset's
 bytes and every decoded accessor were held to the end of the cook)."""
+MANY_PRIMITIVES_FACTOR = 3
+"""The same for a cook of eight 250k-triangle primitives without tangents: ~2.1x, because each
+primitive's arrays go as it is cooked (4.2x while every decoded primitive, its accessors and
+the asset's bytes were held to the end)."""
 NOISE_BYTES = 24 << 20
 """Allocator and page-granularity slack between two processes doing the same imports."""
 
@@ -77,6 +82,18 @@ def test_cook_without_generated_tangents_peaks_near_four_times_its_output(
     """The stages outside MikkTSpace: decode, vertices, weld, order, tables and the file."""
     excess, out, _ = _excess(tmp_path, mirrored_torus(1_000_000), "never", fixed_allowance)
     _assert_within(excess, out, NO_TANGENT_FACTOR)
+
+
+def test_cook_of_many_primitives_frees_each_one_when_it_is_cooked(
+        tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
+    g = GltfBuilder()
+    pos, nrm, uv, tris = mirrored_torus(250_000)
+    g.node(mesh=g.mesh([g.primitive(pos + np.float32(3 * k), tris, normals=nrm, uv0=uv)
+                        for k in range(8)]))
+    src = g.write_glb(tmp_path / "tori.glb")
+    run, report = cook_measured(src, tmp_path / "tori.hscene", "never")
+    _assert_within(run.peak_bytes - fixed_allowance["never"], report["file_bytes"],
+                   MANY_PRIMITIVES_FACTOR)
 
 
 def _estimate(source: Path, tangents: str) -> int:
