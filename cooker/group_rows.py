@@ -16,8 +16,9 @@ Invariants:
   in full, and the rows of any run of equal hashes that holds different rows (a collision) are
   grouped by an exact sort of their bytes instead.
 Two implementations, one result: for large inputs (`use_compiled`) the compiled kernels of
-`cooker.kernels` hash every row, group the hashes in one pass over a table sized by the groups,
-and prove every row equal to its group's first row (a hash collision or a hostile input that
+`cooker.kernels` hash every row (counting an upper bound of the distinct hashes on the way),
+group the hashes in one pass over an 8-byte-slot table sized once from that bound, and prove
+every row equal to its group's first row (a hash collision or a hostile input that
 exhausts the probe budget falls back to the sort below, so the result never rests on the hash).
 Below that, and as that fallback, `group_rows_sorted`: a handful of whole-array numpy passes
 plus one sort of the hashes; its only Python loop runs over the row's 8-byte words.
@@ -84,11 +85,15 @@ def _group_compiled(words: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     from . import kernels
 
     n = words.shape[0]
+    if n >= 1 << 32:  # a table entry holds the group + 1 in 32 bits
+        return None
     hashes = np.empty(n, dtype=np.uint64)
-    kernels.row_hashes(words, hashes)
+    distinct_at_most = kernels.row_hashes(words, hashes)
+    # Load at most 1/2 whatever the data: one probe and one cache miss a row, mostly.
+    table = np.zeros(1 << max(10, (2 * distinct_at_most - 1).bit_length()), dtype=np.uint64)
     first = np.empty(n, dtype=np.int64)
     ids = np.empty(n, dtype=np.int64)
-    groups = kernels.group_hashes(hashes, first, ids, PROBE_BUDGET_PER_ROW * n)
+    groups = kernels.group_hashes(hashes, table, first, ids, PROBE_BUDGET_PER_ROW * n)
     if groups < 0 or not kernels.rows_match(words, first, ids):
         return None
     return first[:groups].copy(), ids

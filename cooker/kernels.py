@@ -30,18 +30,25 @@ _M1 = np.uint64(0xD6E8FEB86659FD93)
 _M2 = np.uint64(0xBF58476D1CE4E5B9)
 _S29 = np.uint64(29)
 _S32 = np.uint64(32)
-_RECENT_BITS = 14  # direct-mapped table of recently seen hashes: 2^14 x 16 B, in L2
-_FIRST_TABLE_BITS = 12
+_LOW32 = np.uint64(0xFFFFFFFF)
+_RECENT_BITS = 12  # direct-mapped table of recently seen hashes: 2^12 x 8 B, in L1
 
 
 # --------------------------------------------------------------------------- row grouping
 
 
 @jit
-def row_hashes(words: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
+def row_hashes(words: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover - compiled
     """64-bit hash of each row of (N, W) uint64 words: every word mixed on its own (the
-    multiplies are independent, so they overlap), summed, and the sum mixed again."""
+    multiplies are independent, so they overlap), summed, and the sum mixed again.
+
+    Returns how many rows missed a small direct-mapped table of recent hashes: at least the
+    number of distinct hashes, so `group_hashes`'s table can be sized once from it (a mesh's
+    repeated corners come close together and mostly hit)."""
     n, w = words.shape
+    recent = np.zeros(1 << _RECENT_BITS, np.uint64)
+    rmask = np.uint64((1 << _RECENT_BITS) - 1)
+    misses = 0
     for i in range(n):
         acc = np.uint64(w)
         for k in range(w):
@@ -53,75 +60,56 @@ def row_hashes(words: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover 
         acc *= _M2
         acc ^= acc >> _S29
         out[i] = acc
+        r = acc & rmask
+        misses += recent[r] != acc
+        recent[r] = acc
+    return misses
 
 
 @jit
-def _grown(table: np.ndarray, bits: int) -> np.ndarray:  # pragma: no cover - compiled
-    """The open-addressing table rehashed into twice the slots."""
-    new = np.zeros((1 << (bits + 1), 2), np.uint64)
-    mask = (1 << (bits + 1)) - 1
-    shift = np.uint64(64 - bits - 1)
-    for s in range(table.shape[0]):
-        if table[s, 1] != 0:
-            slot = np.int64(table[s, 0] >> shift)
-            while new[slot, 1] != 0:
-                slot = (slot + 1) & mask
-            new[slot, 0] = table[s, 0]
-            new[slot, 1] = table[s, 1]
-    return new
-
-
-@jit
-def group_hashes(hashes: np.ndarray, first: np.ndarray, ids: np.ndarray,
+def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: np.ndarray,
                  probe_budget: int) -> int:  # pragma: no cover - compiled
     """Number rows by first appearance of their hash: ``ids[i]`` is the group of row i,
-    ``first[g]`` the first row of group g; returns the group count, or -1 once the table
-    probes exceed `probe_budget` (many distinct hashes on one slot run: hostile input).
+    ``first[g]`` the first row of group g; returns the group count, or -1 once the probes
+    exceed `probe_budget` (many hashes on one slot run: hostile input) or the groups fill
+    half the table (more distinct hashes than `row_hashes` counted: impossible unless the
+    hashes were not its own).
 
-    A small direct-mapped table of recent hashes answers most repeats (a mesh's corners repeat
-    near each other) from L2; the open-addressing table (hash, group + 1) grows with the group
-    count, not the row count, so it stays as small as the distinct rows allow.
-    """
+    `table` is zeroed, a power of two of uint64 entries, ``low 32 hash bits << 32 | group + 1``
+    placed by the high hash bits (linear probing): 8 bytes a slot, allocated once, so the
+    loop is a load, a compare and a store per row, with many loads in flight. A row joins the
+    group whose entry carries its slot run and 32-bit tag; `rows_match` proves it."""
     n = hashes.shape[0]
-    bits = _FIRST_TABLE_BITS
-    table = np.zeros((1 << bits, 2), np.uint64)
+    bits = 0
+    while (1 << bits) < table.shape[0]:
+        bits += 1
     mask = (1 << bits) - 1
     shift = np.uint64(64 - bits)
-    rmask = np.uint64((1 << _RECENT_BITS) - 1)
-    recent = np.zeros((1 << _RECENT_BITS, 2), np.uint64)
+    capacity = table.shape[0] // 2
     groups = 0
     probes = 0
     for i in range(n):
         h = hashes[i]
-        r = np.int64(h & rmask)
-        if recent[r, 0] == h and recent[r, 1] != 0:
-            ids[i] = np.int64(recent[r, 1]) - 1
-            continue
+        tag = h << _S32
         slot = np.int64(h >> shift)
         while True:
             probes += 1
-            tag = table[slot, 1]
-            if tag == 0:
+            entry = table[slot]
+            if entry == 0:
+                if groups == capacity:
+                    return -1
                 g = groups
-                table[slot, 0] = h
-                table[slot, 1] = np.uint64(g + 1)
+                table[slot] = tag | np.uint64(g + 1)
                 first[g] = i
                 groups += 1
-                if 2 * groups > (1 << bits):
-                    table = _grown(table, bits)
-                    bits += 1
-                    mask = (1 << bits) - 1
-                    shift = np.uint64(64 - bits)
                 break
-            if table[slot, 0] == h:
-                g = np.int64(tag) - 1
+            if (entry ^ tag) <= _LOW32:
+                g = np.int64(entry & _LOW32) - 1
                 break
             slot = (slot + 1) & mask
         if probes > probe_budget:
             return -1
         ids[i] = g
-        recent[r, 0] = h
-        recent[r, 1] = np.uint64(g + 1)
     return groups
 
 
@@ -174,25 +162,41 @@ def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapse
 # --------------------------------------------------------------------------- Morton order
 
 
-@jit
-def _spread(v: np.uint64) -> np.uint64:  # pragma: no cover - compiled
-    v &= np.uint64(0x3FF)
-    v = (v | (v << np.uint64(16))) & np.uint64(0x030000FF)
-    v = (v | (v << np.uint64(8))) & np.uint64(0x0300F00F)
-    v = (v | (v << np.uint64(4))) & np.uint64(0x030C30C3)
-    v = (v | (v << np.uint64(2))) & np.uint64(0x09249249)
-    return v
+def _spread_table() -> np.ndarray:
+    """(1024,) uint32: each 10-bit value with two zero bits inserted between its bits."""
+    v = np.arange(1 << 10, dtype=np.uint32)
+    out = np.zeros(1 << 10, np.uint32)
+    for b in range(10):  # per bit, at import
+        out |= ((v >> b) & 1) << (3 * b)
+    return out
+
+
+_SPREAD = _spread_table()  # 4 KB, stays in L1: one load per axis instead of 8 shifts and masks
+_RADIX_BITS = 10
+_INDEX_BITS = 34
+"""A sort item is ``code << 34 | position``: one uint64 moves per element and pass (the code
+above the position, so an unstable compare of items is the stable order of codes), for up
+to 2^34 elements."""
 
 
 @jit
-def _quantise(x: float, lo: float, scale: float) -> np.uint64:  # pragma: no cover - compiled
+def _quantise(x: float, lo: float, scale: float) -> np.int64:  # pragma: no cover - compiled
     """numpy's ``clip(nan_to_num(floor((x - lo) * scale), 0, 0, 0), 0, 1023)``, one value."""
     q = np.floor((x - lo) * scale)
     if not (q > 0.0):  # NaN and -inf map to 0 (nan_to_num), as do negatives (clip)
-        return np.uint64(0)
+        return np.int64(0)
     if q >= 1023.0:  # +inf maps to 0 (nan_to_num's posinf=0) ...
-        return np.uint64(0) if q == np.inf else np.uint64(1023)
-    return np.uint64(q)
+        return np.int64(0) if q == np.inf else np.int64(1023)
+    return np.int64(q)
+
+
+@jit
+def _code(points: np.ndarray, i: int, lo: np.ndarray, scale: np.ndarray, spread: np.ndarray
+          ) -> np.uint64:  # pragma: no cover - compiled
+    """The 30-bit Morton code of point i: x's bits above y's above z's, per level."""
+    return ((np.uint64(spread[_quantise(points[i, 0], lo[0], scale[0])]) << np.uint64(2))
+            | (np.uint64(spread[_quantise(points[i, 1], lo[1], scale[1])]) << np.uint64(1))
+            | np.uint64(spread[_quantise(points[i, 2], lo[2], scale[2])]))
 
 
 @jit
@@ -201,12 +205,9 @@ def morton_keys(points: np.ndarray, lo: np.ndarray, scale: np.ndarray
     """(N,) uint32 30-bit codes of (N, 3) float64 points, quantised as `cooker.order` does."""
     n = points.shape[0]
     out = np.empty(n, np.uint32)
+    spread = _SPREAD
     for i in range(n):
-        qx = _quantise(points[i, 0], lo[0], scale[0])
-        qy = _quantise(points[i, 1], lo[1], scale[1])
-        qz = _quantise(points[i, 2], lo[2], scale[2])
-        out[i] = np.uint32((_spread(qx) << np.uint64(2)) | (_spread(qy) << np.uint64(1))
-                           | _spread(qz))
+        out[i] = np.uint32(_code(points, i, lo, scale, spread))
     return out
 
 
@@ -228,19 +229,27 @@ def centroids(positions: np.ndarray, triangles: np.ndarray
 @jit
 def quantisation(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
     """`cooker.order._quantisation` in one pass: per axis the bounds (NaN where the axis holds a
-    NaN, as numpy's min and max give) and ``1023 / extent``, 0 without a finite extent."""
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    nan = np.zeros(3, np.bool_)
+    NaN, as numpy's min and max give) and ``1023 / extent``, 0 without a finite extent.
+
+    Bounds and NaN flags live in scalars and update by selects, not branches: the loop
+    streams at memory speed whatever order the values come in."""
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    nan0 = nan1 = nan2 = False
     for i in range(points.shape[0]):
-        for j in range(3):
-            x = points[i, j]
-            if x < lo[j]:
-                lo[j] = x
-            if x > hi[j]:
-                hi[j] = x
-            if x != x:
-                nan[j] = True
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        lo0 = x if x < lo0 else lo0
+        hi0 = x if x > hi0 else hi0
+        nan0 |= x != x
+        lo1 = y if y < lo1 else lo1
+        hi1 = y if y > hi1 else hi1
+        nan1 |= y != y
+        lo2 = z if z < lo2 else lo2
+        hi2 = z if z > hi2 else hi2
+        nan2 |= z != z
+    lo = np.array([lo0, lo1, lo2])
+    hi = np.array([hi0, hi1, hi2])
+    nan = np.array([nan0, nan1, nan2])
     scale = np.zeros(3)
     for j in range(3):
         if nan[j]:
@@ -253,40 +262,84 @@ def quantisation(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma
 
 
 @jit
-def stable_radix_order(keys: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
-    """The stable argsort of (N,) uint32 keys below 2^30: three LSD passes of 10 bits. LSD radix
-    passes are stable, so ties keep input order, exactly as ``argsort(kind="stable")``."""
-    n = keys.shape[0]
-    count = np.zeros((3, 1025), np.int64)
-    for i in range(n):  # every pass's histogram from one read of the keys
-        k = keys[i]
-        count[0, (k & 1023) + 1] += 1
-        count[1, ((k >> 10) & 1023) + 1] += 1
-        count[2, ((k >> 20) & 1023) + 1] += 1
-    for d in range(3):
-        for b in range(1024):
-            count[d, b + 1] += count[d, b]
-    order = np.empty(n, np.int64)
-    tmp = np.empty(n, np.int64)
-    k_cur = np.empty(n, np.uint32)
-    k_tmp = np.empty(n, np.uint32)
-    for i in range(n):  # pass 1 reads the input order directly
-        b = keys[i] & 1023
-        dst = count[0, b]
-        count[0, b] = dst + 1
-        order[dst] = i
-        k_cur[dst] = keys[i]
-    for d in (1, 2):
-        shift = 10 * d
+def _radix_items(items: np.ndarray, count: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """The positions of `items` (``code << 34 | position``) in stable code order, by LSD
+    passes of 10 bits over the codes, given each pass's digit histogram (3, 1024).
+
+    LSD passes are stable, and each moves one uint64 per element. A pass whose digit is the
+    same for every element moves nothing and is skipped; the last pass writes the positions
+    straight into the int64 result."""
+    n = items.shape[0]
+    out = np.empty(n, np.int64)
+    digit_mask = np.uint64((1 << _RADIX_BITS) - 1)
+    index_mask = np.uint64((1 << _INDEX_BITS) - 1)
+    passes = [d for d in range(count.shape[0]) if count[d].max() != n]
+    if not passes:
         for i in range(n):
-            b = (k_cur[i] >> shift) & 1023
+            out[i] = np.int64(items[i] & index_mask)
+        return out
+    spare = np.empty(n, np.uint64)
+    for d in passes:
+        at = 0
+        for b in range(count.shape[1]):
+            c = count[d, b]
+            count[d, b] = at
+            at += c
+        shift = np.uint64(_INDEX_BITS + _RADIX_BITS * d)
+        if d == passes[-1]:
+            for i in range(n):
+                x = items[i]
+                b = (x >> shift) & digit_mask
+                dst = count[d, b]
+                count[d, b] = dst + 1
+                out[dst] = np.int64(x & index_mask)
+            break
+        for i in range(n):
+            x = items[i]
+            b = (x >> shift) & digit_mask
             dst = count[d, b]
             count[d, b] = dst + 1
-            tmp[dst] = order[i]
-            k_tmp[dst] = k_cur[i]
-        order, tmp = tmp, order
-        k_cur, k_tmp = k_tmp, k_cur
-    return order
+            spare[dst] = x
+        items, spare = spare, items
+    return out
+
+
+@jit
+def _add_digits(count: np.ndarray, code: np.uint64) -> None:  # pragma: no cover - compiled
+    """Count a 30-bit code's three 10-bit digits in the (3, 1024) histogram."""
+    count[0, code & np.uint64(1023)] += 1
+    count[1, (code >> np.uint64(10)) & np.uint64(1023)] += 1
+    count[2, code >> np.uint64(20)] += 1
+
+
+@jit
+def stable_radix_order(keys: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """The stable argsort of (N,) uint32 keys below 2^30, exactly ``argsort(kind="stable")``
+    (`_radix_items`: ties keep input order)."""
+    n = keys.shape[0]
+    count = np.zeros((3, 1 << _RADIX_BITS), np.int64)
+    items = np.empty(n, np.uint64)
+    for i in range(n):
+        k = np.uint64(keys[i])
+        items[i] = (k << np.uint64(_INDEX_BITS)) | np.uint64(i)
+        _add_digits(count, k)
+    return _radix_items(items, count)
+
+
+@jit
+def morton_permutation(points: np.ndarray, lo: np.ndarray, scale: np.ndarray
+                       ) -> np.ndarray:  # pragma: no cover - compiled
+    """``stable_radix_order(morton_keys(points, lo, scale))`` with the codes, the sort items
+    and the digit histograms made in one pass over the points."""
+    n = points.shape[0]
+    count = np.zeros((3, 1 << _RADIX_BITS), np.int64)
+    items = np.empty(n, np.uint64)
+    spread = _SPREAD
+    for i in range(n):
+        k = _code(points, i, lo, scale, spread)
+        items[i] = (k << np.uint64(_INDEX_BITS)) | np.uint64(i)
+        _add_digits(count, k)
+    return _radix_items(items, count)
 
 
 # --------------------------------------------------------------------------- world boxes

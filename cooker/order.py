@@ -62,19 +62,20 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
 def morton_order(points: np.ndarray) -> np.ndarray:
     """Stable permutation that sorts `points` along the Morton curve.
 
-    Compiled: a stable LSD radix sort of the 30-bit codes (three 10-bit passes). numpy: the sort
-    key is (code << 34) | input position, unique per element, so numpy's fast unstable sort
-    gives exactly the stable order (a stable sort is ~4x slower here).
+    Both sort the key (code << 34) | input position, unique per element, so an unstable order
+    of keys is exactly the stable order of codes. Compiled: the codes and keys in one pass, then
+    LSD radix passes of 10 bits moving one uint64 each (`cooker.kernels.morton_permutation`).
+    numpy: its fast unstable sort (a stable sort is ~4x slower here).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = p.shape[0]
+    if n >= 1 << 34:
+        return np.argsort(morton_codes(p), kind="stable")
     if use_compiled(n):
         from . import kernels
 
         p = np.ascontiguousarray(p)
-        return kernels.stable_radix_order(kernels.morton_keys(p, *kernels.quantisation(p)))
-    if n >= 1 << 34:
-        return np.argsort(morton_codes(p), kind="stable")
+        return kernels.morton_permutation(p, *kernels.quantisation(p))
     key = (morton_codes(p) << np.uint64(34)) | np.arange(n, dtype=np.uint64)
     return np.argsort(key)
 

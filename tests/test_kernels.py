@@ -67,7 +67,12 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     v = _vertices(np.random.default_rng(3), 5000, 300)
     want = ref.group_rows(v)
-    monkeypatch.setattr(kernels, "row_hashes", lambda words, out: out.fill(7))
+
+    def one_hash(words: np.ndarray, out: np.ndarray) -> int:
+        out.fill(7)
+        return 1
+
+    monkeypatch.setattr(kernels, "row_hashes", one_hash)
     got = gr.group_rows(v)
     assert _same(got[0], want[0]) and _same(got[1], want[1])
     monkeypatch.undo()
@@ -78,9 +83,15 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     # The kernel itself gives up past its budget rather than probing on.
     words = gr._row_words((v,))
     hashes = np.zeros(len(v), np.uint64)
-    hashes[:] = np.arange(len(v), dtype=np.uint64) << np.uint64(40)  # distinct, one slot run
+    i = np.arange(len(v), dtype=np.uint64)
+    hashes[:] = (i << np.uint64(40)) | i  # distinct hashes and tags, a few long slot runs
     first, ids = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
-    assert kernels.group_hashes(hashes, first, ids, 8 * len(v)) == -1
+    table = np.zeros(1 << 14, np.uint64)
+    assert kernels.group_hashes(hashes, table, first, ids, 8 * len(v)) == -1
+    # More distinct hashes than the table was sized for (half its slots): it gives up too.
+    table = np.zeros(1 << 10, np.uint64)
+    spread = np.arange(len(v), dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    assert kernels.group_hashes(spread, table, first, ids, 8 * len(v)) == -1
     assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)))
 
 
