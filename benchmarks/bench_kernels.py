@@ -5,6 +5,13 @@ dedup) on 1M-element inputs: the compiled kernel's time, the cooker's numpy path
 the thresholds (forced by tests/support/kernel_reference.py, timed in the same run), and the
 bound: one pass that reads the kernel's input bytes and writes its output bytes (``np.copyto``
 of the output size plus a read-only reduction over the rest of the input), best of several.
+Those bytes are what each kernel must at least touch: the weld reads every packed vertex and
+triangle and writes the welded vertices and triangles; row grouping reads the rows and writes
+ids (N) and first rows (G), int64; Morton order reads the points (the triangles and 12 bytes
+of position per vertex for triangles) and writes the int64 permutation; world AABBs read two
+float32 boxes and a 4x4 float32 matrix and write two boxes. The destination is written
+before the timing (no page faults), while the kernels return fresh arrays: the bound is the
+stricter for it.
 The chart is time / bound.
 Also the compiler's cost: a fresh process's first call with an empty cache (compiles) and with
 the cache that run wrote.
@@ -97,12 +104,15 @@ def _cases(n_tris: int, n_inst: int) -> list[dict]:
     lo, hi, m, key = _instances(n_inst, rng)
     centres = (lo.astype(np.float64) + hi) * 0.5
     perm = order.triangle_order(pos, wt)
+    # group_rows writes ids (N int64) and first (G int64): the bound writes those bytes.
+    weld_groups = ref.group_rows(v)[0].shape[0]
+    tlas_groups = ref.group_rows(key)[0].shape[0]
     return [
         dict(name="weld", fast=lambda: weld.weld(v, tri), slow=lambda: ref.weld(v, tri),
              n=tri.shape[0], in_bytes=v.nbytes + tri.nbytes, out_bytes=wv.nbytes + wt.nbytes),
         dict(name="group_rows (weld's vertices)", fast=lambda: group_rows.group_rows(v),
              slow=lambda: ref.group_rows(v), n=v.shape[0], in_bytes=v.nbytes,
-             out_bytes=16 * v.shape[0]),
+             out_bytes=8 * (v.shape[0] + weld_groups)),
         dict(name="triangle Morton order", fast=lambda: order.triangle_order(pos, wt),
              slow=lambda: ref.triangle_order(pos, wt), n=wt.shape[0],
              in_bytes=wt.nbytes + pos.shape[0] * 12, out_bytes=8 * wt.shape[0]),
@@ -117,7 +127,7 @@ def _cases(n_tris: int, n_inst: int) -> list[dict]:
              in_bytes=lo.nbytes + hi.nbytes + m.nbytes, out_bytes=lo.nbytes + hi.nbytes),
         dict(name="TLAS dedup", fast=lambda: group_rows.group_rows(key),
              slow=lambda: ref.group_rows(key), n=n_inst, in_bytes=key.nbytes,
-             out_bytes=16 * n_inst),
+             out_bytes=8 * (n_inst + tlas_groups)),
     ]
 
 
