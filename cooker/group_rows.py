@@ -64,10 +64,27 @@ def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     words = _row_words(columns)
     if use_compiled(n):
-        found = _group_compiled(words)
+        found = _group_compiled(words, None)
+        if found is not None:
+            return found[0], found[1]
+    return _group_sorted(words)
+
+
+def group_records(records: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`group_rows(records)` and the distinct records, ``records[first]``.
+
+    Compiled, for records of whole 8-byte words, the pass that proves the groups copies each
+    group's first record as it reads it: one pass over the records instead of a second,
+    scattered read of the first ones."""
+    n = records.shape[0]
+    if n and records.dtype.itemsize % 8 == 0 and use_compiled(n):
+        words = _row_words((records,))
+        found = _group_compiled(words, records.dtype)
         if found is not None:
             return found
-    return _group_sorted(words)
+    first, ids = group_rows(records)
+    raw = np.ascontiguousarray(records).view(np.dtype((np.void, records.dtype.itemsize)))
+    return first, ids, raw[first].view(records.dtype)
 
 
 def group_rows_sorted(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,23 +97,32 @@ def group_rows_sorted(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return _group_sorted(_row_words(columns))
 
 
-def _group_compiled(words: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The compiled grouping, or None where it cannot prove its result (then sort)."""
+def _group_compiled(words: np.ndarray, dtype: np.dtype | None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The compiled grouping, or None where it cannot prove its result (then sort); with a
+    `dtype` (whole words), the distinct rows as records of it, else an empty third array."""
     from . import kernels
 
-    n = words.shape[0]
+    n, w = words.shape
     if n >= 1 << 32:  # a table entry holds the group + 1 in 32 bits
         return None
     hashes = np.empty(n, dtype=np.uint64)
-    distinct_at_most = kernels.row_hashes(words, hashes)
+    ids = np.empty(n, dtype=np.int64)
+    distinct_at_most = kernels.row_hashes(words, hashes, ids)
     # Load at most 1/2 whatever the data: one probe and one cache miss a row, mostly.
     table = np.zeros(1 << max(10, (2 * distinct_at_most - 1).bit_length()), dtype=np.uint64)
-    first = np.empty(n, dtype=np.int64)
-    ids = np.empty(n, dtype=np.int64)
+    first = np.empty(table.shape[0] // 2, dtype=np.int64)
     groups = kernels.group_hashes(hashes, table, first, ids, PROBE_BUDGET_PER_ROW * n)
-    if groups < 0 or not kernels.rows_match(words, first, ids):
+    del hashes, table
+    if groups < 0:
         return None
-    return first[:groups].copy(), ids
+    first = first[:groups].copy()
+    distinct = np.empty((groups if dtype is not None else 0, w), dtype=np.uint64)
+    if not kernels.rows_match(words, first, ids, distinct):
+        return None
+    if dtype is None:
+        return first, ids, distinct
+    return first, ids, distinct.view(dtype).reshape(groups)
 
 
 def _group_sorted(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -38,15 +38,19 @@ _RECENT_BITS = 12  # direct-mapped table of recently seen hashes: 2^12 x 8 B, in
 
 
 @jit
-def row_hashes(words: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover - compiled
+def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray
+               ) -> int:  # pragma: no cover - compiled
     """64-bit hash of each row of (N, W) uint64 words: every word mixed on its own (the
     multiplies are independent, so they overlap), summed, and the sum mixed again.
 
-    Returns how many rows missed a small direct-mapped table of recent hashes: at least the
-    number of distinct hashes, so `group_hashes`'s table can be sized once from it (a mesh's
-    repeated corners come close together and mostly hit)."""
+    A direct-mapped table of recent hashes and their rows sets ``earlier[i]`` to an earlier
+    row with row i's hash, or -1 where none is recent: a mesh's repeated corners come close
+    together, and `group_hashes` gives such a row the earlier row's group without a probe.
+    Returns the count of -1s: at least the number of distinct hashes, so the grouping's
+    table can be sized once from it."""
     n, w = words.shape
-    recent = np.zeros(1 << _RECENT_BITS, np.uint64)
+    recent_hash = np.zeros(1 << _RECENT_BITS, np.uint64)
+    recent_row = np.full(1 << _RECENT_BITS, -1, np.int64)
     rmask = np.uint64((1 << _RECENT_BITS) - 1)
     misses = 0
     for i in range(n):
@@ -60,9 +64,12 @@ def row_hashes(words: np.ndarray, out: np.ndarray) -> int:  # pragma: no cover -
         acc *= _M2
         acc ^= acc >> _S29
         out[i] = acc
-        r = acc & rmask
-        misses += recent[r] != acc
-        recent[r] = acc
+        r = np.int64(acc & rmask)
+        j = recent_row[r] if recent_hash[r] == acc else -1  # a select: hits come at random
+        earlier[i] = j
+        misses += j < 0
+        recent_hash[r] = acc
+        recent_row[r] = i
     return misses
 
 
@@ -75,10 +82,12 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
     half the table (more distinct hashes than `row_hashes` counted: impossible unless the
     hashes were not its own).
 
-    `table` is zeroed, a power of two of uint64 entries, ``low 32 hash bits << 32 | group + 1``
-    placed by the high hash bits (linear probing): 8 bytes a slot, allocated once, so the
-    loop is a load, a compare and a store per row, with many loads in flight. A row joins the
-    group whose entry carries its slot run and 32-bit tag; `rows_match` proves it."""
+    `ids` comes in as `row_hashes`'s ``earlier``: a row with an earlier row of its hash
+    takes that row's group. The others probe `table`, zeroed, a power of two of uint64
+    entries, ``low 32 hash bits << 32 | group + 1`` placed by the high hash bits (linear
+    probing): 8 bytes a slot, allocated once, so the loop is a load, a compare and a store
+    per row, with many loads in flight. A row joins the group whose entry carries its slot
+    run and 32-bit tag; `rows_match` proves it."""
     n = hashes.shape[0]
     bits = 0
     while (1 << bits) < table.shape[0]:
@@ -89,6 +98,10 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
     groups = 0
     probes = 0
     for i in range(n):
+        j = ids[i]
+        if j >= 0:
+            ids[i] = ids[j]
+            continue
         h = hashes[i]
         tag = h << _S32
         slot = np.int64(h >> shift)
@@ -114,13 +127,24 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
 
 
 @jit
-def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray
+def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray, distinct: np.ndarray
                ) -> bool:  # pragma: no cover - compiled
-    """True iff every row's words equal those of its group's first row (branch-free compare)."""
+    """True iff every row's words equal those of its group's first row. A row that is its
+    group's first has nothing to compare (most rows, where few repeat); it is copied to
+    ``distinct[group]`` instead where `distinct` has rows (G, W), so a caller that wants the
+    distinct rows gets them from this pass over the words rather than from a gather of
+    scattered rows. Pass a (0, W) `distinct` to copy nothing."""
     n, w = words.shape
+    copy = distinct.shape[0] > 0
     differ = np.uint64(0)
     for i in range(n):
-        r = first[ids[i]]
+        g = ids[i]
+        r = first[g]
+        if r == i:
+            if copy:
+                for k in range(w):
+                    distinct[g, k] = words[i, k]
+            continue
         for k in range(w):
             differ |= words[i, k] ^ words[r, k]
     return differ == 0
@@ -131,16 +155,20 @@ def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray
 
 @jit
 def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapsed: bool
-              ) -> tuple[np.ndarray, np.ndarray, int]:  # pragma: no cover - compiled
+              ) -> tuple[np.ndarray, np.ndarray, int, bool]:  # pragma: no cover - compiled
     """One pass over the triangles: corners mapped through `ids`, a triangle dropped when two
     of its corners land on one group (if `drop_collapsed`), survivors renumbered in order of
-    first use. Returns (group of each output vertex, (T', 3) int64 triangles, T')."""
+    first use. Returns (group of each output vertex, (T', 3) int64 triangles, T', whether
+    that group list is ``arange``: the triangles first use the groups in their own order,
+    as a mesh's corners listed triangle by triangle do, and the caller's rows need no
+    gather)."""
     t = triangles.shape[0]
     remap = np.full(groups, -1, np.int64)
     order = np.empty(groups, np.int64)
     out = np.empty((t, 3), np.int64)
     used = 0
     kept = 0
+    in_order = True
     for i in range(t):
         a = ids[triangles[i, 0]]
         b = ids[triangles[i, 1]]
@@ -153,10 +181,11 @@ def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapse
                 v = used
                 remap[g] = v
                 order[v] = g
+                in_order &= g == v
                 used += 1
             out[kept, j] = v
         kept += 1
-    return order[:used], out[:kept], kept
+    return order[:used], out[:kept], kept, in_order and used == groups
 
 
 # --------------------------------------------------------------------------- Morton order

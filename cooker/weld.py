@@ -15,21 +15,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from .group_rows import group_rows, use_compiled
+from .group_rows import group_records, group_rows, use_compiled
 
 
 def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """(vertices (N,), triangles (T,3)) -> (welded (M,), triangles (T',3) int64, dropped)."""
     if triangles.shape[0] == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64), 0
-    first, inverse = group_rows(vertices)
     if use_compiled(triangles.size):
         from . import kernels
 
-        # One pass: corners through the groups, collapsed triangles dropped, first-use order.
-        order, tri, kept = kernels.first_use(inverse, np.ascontiguousarray(triangles),
-                                             first.shape[0], True)
-        return take_rows(vertices, first[order]), tri, int(triangles.shape[0] - kept)
+        first, inverse, distinct = group_records(vertices)
+        # One pass: corners through the groups, collapsed triangles dropped, first-use order
+        # (the groups' own order, where corners come triangle by triangle: no gather).
+        order, tri, kept, in_order = kernels.first_use(
+            inverse, np.ascontiguousarray(triangles), first.shape[0], True)
+        welded = distinct if in_order else take_rows(distinct, order)
+        return welded, tri, int(triangles.shape[0] - kept)
+    first, inverse = group_rows(vertices)
     tri = inverse[triangles]
     keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
     dropped = int(triangles.shape[0] - np.count_nonzero(keep))
@@ -52,8 +55,8 @@ def compact_first_use(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.n
         from . import kernels
 
         ids = np.arange(vertices.shape[0], dtype=np.int64)
-        order, tri, _ = kernels.first_use(ids, np.ascontiguousarray(triangles).reshape(-1, 3),
-                                          vertices.shape[0], False)
+        order, tri, _, _ = kernels.first_use(
+            ids, np.ascontiguousarray(triangles).reshape(-1, 3), vertices.shape[0], False)
         return take_rows(vertices, order), tri
     first_pos = np.full(vertices.shape[0], np.iinfo(np.int64).max, dtype=np.int64)
     np.minimum.at(first_pos, flat, np.arange(flat.size, dtype=np.int64))

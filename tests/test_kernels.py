@@ -62,17 +62,28 @@ def test_group_rows_equals_the_sort_on_duplicated_rows(path: str, seed: int, n: 
 
 
 def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
-    """Every row hashing alike (a collision on every pair), or a probe budget of 0 (the guard
-    against hostile hashes piling onto one slot): the compiled path must notice and sort."""
+    """Every row hashing alike (a collision on every pair, found through the table or through
+    the recent rows), or a probe budget of 0 (the guard against hostile hashes piling onto one
+    slot): the compiled path must notice and sort."""
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     v = _vertices(np.random.default_rng(3), 5000, 300)
     want = ref.group_rows(v)
 
-    def one_hash(words: np.ndarray, out: np.ndarray) -> int:
+    def one_hash(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
         out.fill(7)
+        earlier.fill(-1)
         return 1
 
     monkeypatch.setattr(kernels, "row_hashes", one_hash)
+    got = gr.group_rows(v)
+    assert _same(got[0], want[0]) and _same(got[1], want[1])
+
+    def previous_row_alike(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
+        out.fill(7)
+        earlier[:] = np.arange(-1, len(earlier) - 1)  # every row "hashes as the one before"
+        return 1
+
+    monkeypatch.setattr(kernels, "row_hashes", previous_row_alike)
     got = gr.group_rows(v)
     assert _same(got[0], want[0]) and _same(got[1], want[1])
     monkeypatch.undo()
@@ -85,14 +96,15 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     hashes = np.zeros(len(v), np.uint64)
     i = np.arange(len(v), dtype=np.uint64)
     hashes[:] = (i << np.uint64(40)) | i  # distinct hashes and tags, a few long slot runs
-    first, ids = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
+    first, ids = np.empty(len(v), np.int64), np.full(len(v), -1, np.int64)
     table = np.zeros(1 << 14, np.uint64)
     assert kernels.group_hashes(hashes, table, first, ids, 8 * len(v)) == -1
     # More distinct hashes than the table was sized for (half its slots): it gives up too.
     table = np.zeros(1 << 10, np.uint64)
+    ids.fill(-1)
     spread = np.arange(len(v), dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
     assert kernels.group_hashes(spread, table, first, ids, 8 * len(v)) == -1
-    assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)))
+    assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)), words[:0])
 
 
 @CASES
@@ -106,6 +118,9 @@ def test_weld_equals_the_numpy_weld(path: str, seed: int, t: int, distinct: int)
     tri[collapse, 1] = tri[collapse, 0]
     got, want = weld.weld(v, tri), ref.weld(v, tri)
     assert _same(got[0], want[0]) and _same(got[1], want[1]) and got[2] == want[2]
+    corners = np.arange(3 * t).reshape(t, 3)  # listed triangle by triangle: first use in order
+    got, want_c = weld.weld(v, corners), ref.weld(v, corners)
+    assert _same(got[0], want_c[0]) and _same(got[1], want_c[1]) and got[2] == want_c[2]
     shuffled = want[1][rng.permutation(len(want[1]))]  # as the order stage hands it back
     a, b = weld.compact_first_use(want[0], shuffled), ref.compact_first_use(want[0], shuffled)
     assert _same(a[0], b[0]) and _same(a[1], b[1])
