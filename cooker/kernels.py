@@ -19,7 +19,13 @@ Invariants (each caller's module states what its results mean; these are the loo
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from runtime.jit import jit
 
@@ -32,6 +38,34 @@ _S29 = np.uint64(29)
 _S32 = np.uint64(32)
 _LOW32 = np.uint64(0xFFFFFFFF)
 _RECENT_BITS = 12  # direct-mapped table of recently seen hashes: 2^12 x 8 B, in L1
+
+
+_PREFETCH_AHEAD = 48
+"""Rows between a table slot's prefetch and its probe: enough to cover a cache miss with the
+probes of the rows between (measured: 32-64 alike, 8 too few)."""
+
+
+@intrinsic
+def _prefetch(typingctx: Any, array: Any, index: Any) -> Any:  # pragma: no cover - compiled
+    """Ask the cache for ``array[index]`` without waiting for it (LLVM's ``llvm.prefetch``:
+    read, high locality; a no-op on targets without one). A plain load would do the same
+    but hold up every later instruction until the line came; the probe loop then keeps one
+    miss in flight instead of dozens."""
+    sig = types.void(array, index)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        array_type = signature.args[0]
+        view = context.make_array(array_type)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, array_type, view, [args[1]],
+                                       wraparound=False)
+        byte_ptr = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fn = builder.module.declare_intrinsic(
+            "llvm.prefetch", [byte_ptr], ir.FunctionType(ir.VoidType(), [byte_ptr] + [i32] * 3))
+        builder.call(fn, [builder.bitcast(ptr, byte_ptr), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 # --------------------------------------------------------------------------- row grouping
@@ -86,8 +120,9 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
     takes that row's group. The others probe `table`, zeroed, a power of two of uint64
     entries, ``low 32 hash bits << 32 | group + 1`` placed by the high hash bits (linear
     probing): 8 bytes a slot, allocated once, so the loop is a load, a compare and a store
-    per row, with many loads in flight. A row joins the group whose entry carries its slot
-    run and 32-bit tag; `rows_match` proves it."""
+    per row, and the slot is prefetched `_PREFETCH_AHEAD` rows before (the table is larger
+    than the caches wherever most rows are distinct). A row joins the group whose entry
+    carries its slot run and 32-bit tag; `rows_match` proves it."""
     n = hashes.shape[0]
     bits = 0
     while (1 << bits) < table.shape[0]:
@@ -98,6 +133,8 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
     groups = 0
     probes = 0
     for i in range(n):
+        if i + _PREFETCH_AHEAD < n:  # the slot a later row probes first, on its way already
+            _prefetch(table, np.int64(hashes[i + _PREFETCH_AHEAD] >> shift))
         j = ids[i]
         if j >= 0:
             ids[i] = ids[j]

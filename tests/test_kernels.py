@@ -77,6 +77,18 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     monkeypatch.setattr(kernels, "row_hashes", one_hash)
     got = gr.group_rows(v)
     assert _same(got[0], want[0]) and _same(got[1], want[1])
+    monkeypatch.undo()
+    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
+    # A real collision of the row hash, in consecutive rows: the recent-row shortcut and the
+    # table both see one hash for two different rows.
+    a = np.arange(1, 8, dtype=np.uint64)
+    rows = np.stack([a, _colliding_row(a)] * 40)
+    hashes, earlier = np.empty(len(rows), np.uint64), np.empty(len(rows), np.int64)
+    kernels.row_hashes(rows, hashes, earlier)
+    assert hashes[0] == hashes[1] and not np.array_equal(rows[0], rows[1])
+    assert earlier[1] == 0  # the shortcut points at a different row: the proof must catch it
+    got = gr.group_rows(rows)
+    assert got[0].tolist() == [0, 1] and got[1].tolist() == [0, 1] * 40
 
     def previous_row_alike(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
         out.fill(7)
@@ -105,6 +117,38 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     spread = np.arange(len(v), dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
     assert kernels.group_hashes(spread, table, first, ids, 8 * len(v)) == -1
     assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)), words[:0])
+
+
+_MASK = (1 << 64) - 1
+
+
+def _word_mix(x: int, k: int) -> int:
+    """Word k's term of `kernels.row_hashes`' sum, in Python integers."""
+    x = (x + int(kernels._MIX_WORDS[k])) & _MASK
+    x ^= x >> 32
+    x = (x * int(kernels._M1)) & _MASK
+    return x ^ (x >> 29)
+
+
+def _word_unmix(y: int, k: int) -> int:
+    """The word whose term is y (each step of the term is a bijection)."""
+    x = y
+    for _ in range(3):  # x ^ (x >> 29) undone: three rounds cover 64 bits
+        x = y ^ (x >> 29)
+    x = (x * pow(int(kernels._M1), -1, 1 << 64)) & _MASK
+    x ^= x >> 32
+    return (x - int(kernels._MIX_WORDS[k])) & _MASK
+
+
+def _colliding_row(row: np.ndarray) -> np.ndarray:
+    """A different row of uint64 words with `row`'s hash: word 0 changed, word 1 chosen so
+    that the sum of the words' terms (all the hash depends on) stays the same."""
+    w0, w1 = int(row[0]), int(row[1])
+    new0 = (w0 + 1) & _MASK
+    term1 = (_word_mix(w0, 0) + _word_mix(w1, 1) - _word_mix(new0, 0)) & _MASK
+    out = row.copy()
+    out[0], out[1] = new0, _word_unmix(term1, 1)
+    return out
 
 
 @CASES
