@@ -103,7 +103,7 @@ def _cases(n_tris: int, n_inst: int) -> list[dict]:
     pos = wv["position"]
     lo, hi, m, key = _instances(n_inst, rng)
     centres = (lo.astype(np.float64) + hi) * 0.5
-    perm = order.triangle_order(pos, wt)
+    ordered = wt[order.triangle_order(pos, wt)]  # as the order stage hands them back
     # group_rows writes ids (N int64) and first (G int64): the bound writes those bytes.
     weld_groups = ref.group_rows(v)[0].shape[0]
     tlas_groups = ref.group_rows(key)[0].shape[0]
@@ -116,8 +116,8 @@ def _cases(n_tris: int, n_inst: int) -> list[dict]:
         dict(name="triangle Morton order", fast=lambda: order.triangle_order(pos, wt),
              slow=lambda: ref.triangle_order(pos, wt), n=wt.shape[0],
              in_bytes=wt.nbytes + pos.shape[0] * 12, out_bytes=8 * wt.shape[0]),
-        dict(name="first-use renumber", fast=lambda: weld.compact_first_use(wv, wt[perm]),
-             slow=lambda: ref.compact_first_use(wv, wt[perm]), n=wt.shape[0],
+        dict(name="first-use renumber", fast=lambda: weld.compact_first_use(wv, ordered),
+             slow=lambda: ref.compact_first_use(wv, ordered), n=wt.shape[0],
              in_bytes=wt.nbytes + wv.nbytes, out_bytes=wt.nbytes + wv.nbytes),
         dict(name="instance Morton order", fast=lambda: order.morton_order(centres),
              slow=lambda: ref.morton_order(centres), n=n_inst, in_bytes=centres.nbytes,

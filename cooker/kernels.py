@@ -225,6 +225,23 @@ def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapse
     return order[:used], out[:kept], kept, in_order and used == groups
 
 
+@jit
+def gather_rows(words: np.ndarray, index: np.ndarray, out: np.ndarray
+                ) -> None:  # pragma: no cover - compiled
+    """``out[j] = words[index[j]]`` for (N, W) uint64 rows, each source row prefetched
+    `_PREFETCH_AHEAD` rows before it is copied: a renumbering's index is a permutation, and
+    numpy's gather waits for one missing row at a time."""
+    w = words.shape[1]
+    flat = words.reshape(-1)
+    n = index.shape[0]
+    for j in range(n):
+        if j + _PREFETCH_AHEAD < n:
+            _prefetch(flat, index[j + _PREFETCH_AHEAD] * w)
+        r = index[j]
+        for k in range(w):
+            out[j, k] = words[r, k]
+
+
 # --------------------------------------------------------------------------- Morton order
 
 

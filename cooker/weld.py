@@ -68,6 +68,19 @@ def compact_first_use(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.n
 
 
 def take_rows(records: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """records[index] for a structured array, through an opaque-bytes view (6x faster)."""
-    raw = np.ascontiguousarray(records).view(np.dtype((np.void, records.dtype.itemsize)))
+    """records[index] for a structured array: for many records of whole 8-byte words a
+    compiled copy that prefetches the rows it will need (`cooker.kernels.gather_rows`, 2x
+    faster on a permutation), else through an opaque-bytes view (6x faster than numpy's
+    structured gather)."""
+    records = np.ascontiguousarray(records)
+    size = records.dtype.itemsize
+    if size % 8 == 0 and use_compiled(index.shape[0]):
+        from . import kernels
+
+        out = np.empty(index.shape[0], records.dtype)
+        kernels.gather_rows(records.view(np.uint64).reshape(-1, size // 8),
+                            np.ascontiguousarray(index, dtype=np.int64),
+                            out.view(np.uint64).reshape(-1, size // 8))
+        return out
+    raw = records.view(np.dtype((np.void, size)))
     return raw[index].view(records.dtype)
