@@ -14,7 +14,10 @@ Invariants (each caller's module states what its results mean; these are the loo
   equal to its group's first row, and the caller falls back to an exact sort where it does not
   (a collision) or where probing exceeded its budget (hostile hashes): exactness never rests
   on the hash.
-* Outputs are preallocated by the caller or returned fresh; no kernel keeps state.
+* Outputs and temporaries of the input's size are allocated by the caller, in numpy: numpy
+  asks the kernel for huge pages on large arrays and numba's allocator does not, and a fresh
+  24 MB array of 4 KB pages costs ~15 ms of page faults on first touch (numpy's: ~2 ms). No
+  kernel keeps state.
 """
 
 from __future__ import annotations
@@ -191,18 +194,17 @@ def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray, distinct: 
 
 
 @jit
-def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapsed: bool
-              ) -> tuple[np.ndarray, np.ndarray, int, bool]:  # pragma: no cover - compiled
+def first_use(ids: np.ndarray, triangles: np.ndarray, drop_collapsed: bool, remap: np.ndarray,
+              order: np.ndarray, out: np.ndarray
+              ) -> tuple[int, int, bool]:  # pragma: no cover - compiled
     """One pass over the triangles: corners mapped through `ids`, a triangle dropped when two
     of its corners land on one group (if `drop_collapsed`), survivors renumbered in order of
-    first use. Returns (group of each output vertex, (T', 3) int64 triangles, T', whether
-    that group list is ``arange``: the triangles first use the groups in their own order,
-    as a mesh's corners listed triangle by triangle do, and the caller's rows need no
-    gather)."""
+    first use into `out` (T, 3). `remap` (G,) is all -1; ``order[v]`` becomes the group of
+    output vertex v. Returns (vertices used, triangles kept, whether ``order[:used]`` is
+    ``arange(G)``: the triangles first use the groups in their own order, as a mesh's
+    corners listed triangle by triangle do, and the caller's rows need no gather)."""
     t = triangles.shape[0]
-    remap = np.full(groups, -1, np.int64)
-    order = np.empty(groups, np.int64)
-    out = np.empty((t, 3), np.int64)
+    groups = remap.shape[0]
     used = 0
     kept = 0
     in_order = True
@@ -222,7 +224,7 @@ def first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapse
                 used += 1
             out[kept, j] = v
         kept += 1
-    return order[:used], out[:kept], kept, in_order and used == groups
+    return used, kept, in_order and used == groups
 
 
 @jit
@@ -283,30 +285,24 @@ def _code(points: np.ndarray, i: int, lo: np.ndarray, scale: np.ndarray, spread:
 
 
 @jit
-def morton_keys(points: np.ndarray, lo: np.ndarray, scale: np.ndarray
-                ) -> np.ndarray:  # pragma: no cover - compiled
+def morton_keys(points: np.ndarray, lo: np.ndarray, scale: np.ndarray, out: np.ndarray
+                ) -> None:  # pragma: no cover - compiled
     """(N,) uint32 30-bit codes of (N, 3) float64 points, quantised as `cooker.order` does."""
-    n = points.shape[0]
-    out = np.empty(n, np.uint32)
     spread = _SPREAD
-    for i in range(n):
+    for i in range(points.shape[0]):
         out[i] = np.uint32(_code(points, i, lo, scale, spread))
-    return out
 
 
 @jit
-def centroids(positions: np.ndarray, triangles: np.ndarray
-              ) -> np.ndarray:  # pragma: no cover - compiled
-    """(T, 3) float64 centroids, as numpy's ``positions.astype(f64)[tri].mean(axis=1)``:
-    ((p0 + p1) + p2) / 3 per coordinate."""
-    t = triangles.shape[0]
-    out = np.empty((t, 3), np.float64)
-    for i in range(t):
+def centroids(positions: np.ndarray, triangles: np.ndarray, out: np.ndarray
+              ) -> None:  # pragma: no cover - compiled
+    """(T, 3) float64 centroids into `out`, as numpy's
+    ``positions.astype(f64)[tri].mean(axis=1)``: ((p0 + p1) + p2) / 3 per coordinate."""
+    for i in range(triangles.shape[0]):
         a, b, c = triangles[i, 0], triangles[i, 1], triangles[i, 2]
         for j in range(3):
             out[i, j] = ((np.float64(positions[a, j]) + np.float64(positions[b, j]))
                          + np.float64(positions[c, j])) / 3.0
-    return out
 
 
 @jit
@@ -345,23 +341,23 @@ def quantisation(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma
 
 
 @jit
-def _radix_items(items: np.ndarray, count: np.ndarray) -> np.ndarray:  # pragma: no cover
-    """The positions of `items` (``code << 34 | position``) in stable code order, by LSD
-    passes of 10 bits over the codes, given each pass's digit histogram (3, 1024).
+def _radix_items(items: np.ndarray, count: np.ndarray, spare: np.ndarray, out: np.ndarray
+                 ) -> None:  # pragma: no cover - compiled
+    """The positions of `items` (``code << 34 | position``) in stable code order, into the
+    int64 `out`, by LSD passes of 10 bits over the codes, given each pass's digit histogram
+    (3, 1024); `spare` is scratch of the items' size (both it and `items` are overwritten).
 
     LSD passes are stable, and each moves one uint64 per element. A pass whose digit is the
     same for every element moves nothing and is skipped; the last pass writes the positions
-    straight into the int64 result."""
+    straight into the result."""
     n = items.shape[0]
-    out = np.empty(n, np.int64)
     digit_mask = np.uint64((1 << _RADIX_BITS) - 1)
     index_mask = np.uint64((1 << _INDEX_BITS) - 1)
     passes = [d for d in range(count.shape[0]) if count[d].max() != n]
     if not passes:
         for i in range(n):
             out[i] = np.int64(items[i] & index_mask)
-        return out
-    spare = np.empty(n, np.uint64)
+        return
     for d in passes:
         at = 0
         for b in range(count.shape[1]):
@@ -384,7 +380,6 @@ def _radix_items(items: np.ndarray, count: np.ndarray) -> np.ndarray:  # pragma:
             count[d, b] = dst + 1
             spare[dst] = x
         items, spare = spare, items
-    return out
 
 
 @jit
@@ -396,33 +391,32 @@ def _add_digits(count: np.ndarray, code: np.uint64) -> None:  # pragma: no cover
 
 
 @jit
-def stable_radix_order(keys: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
-    """The stable argsort of (N,) uint32 keys below 2^30, exactly ``argsort(kind="stable")``
-    (`_radix_items`: ties keep input order)."""
-    n = keys.shape[0]
+def stable_radix_order(keys: np.ndarray, items: np.ndarray, spare: np.ndarray, out: np.ndarray
+                       ) -> None:  # pragma: no cover - compiled
+    """The stable argsort of (N,) uint32 keys below 2^30 into the int64 `out`, exactly
+    ``argsort(kind="stable")`` (`_radix_items`: ties keep input order); `items` and `spare`
+    are (N,) uint64 scratch."""
     count = np.zeros((3, 1 << _RADIX_BITS), np.int64)
-    items = np.empty(n, np.uint64)
-    for i in range(n):
+    for i in range(keys.shape[0]):
         k = np.uint64(keys[i])
         items[i] = (k << np.uint64(_INDEX_BITS)) | np.uint64(i)
         _add_digits(count, k)
-    return _radix_items(items, count)
+    _radix_items(items, count, spare, out)
 
 
 @jit
-def morton_permutation(points: np.ndarray, lo: np.ndarray, scale: np.ndarray
-                       ) -> np.ndarray:  # pragma: no cover - compiled
-    """``stable_radix_order(morton_keys(points, lo, scale))`` with the codes, the sort items
-    and the digit histograms made in one pass over the points."""
-    n = points.shape[0]
+def morton_permutation(points: np.ndarray, lo: np.ndarray, scale: np.ndarray,
+                       items: np.ndarray, spare: np.ndarray, out: np.ndarray
+                       ) -> None:  # pragma: no cover - compiled
+    """`stable_radix_order` of `morton_keys`, with the codes, the sort items and the digit
+    histograms made in one pass over the points."""
     count = np.zeros((3, 1 << _RADIX_BITS), np.int64)
-    items = np.empty(n, np.uint64)
     spread = _SPREAD
-    for i in range(n):
+    for i in range(points.shape[0]):
         k = _code(points, i, lo, scale, spread)
         items[i] = (k << np.uint64(_INDEX_BITS)) | np.uint64(i)
         _add_digits(count, k)
-    return _radix_items(items, count)
+    _radix_items(items, count, spare, out)
 
 
 # --------------------------------------------------------------------------- world boxes

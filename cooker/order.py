@@ -50,7 +50,9 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
         from . import kernels
 
         p = np.ascontiguousarray(p)
-        return kernels.morton_keys(p, *kernels.quantisation(p)).astype(np.uint64)
+        codes = np.empty(p.shape[0], np.uint32)
+        kernels.morton_keys(p, *kernels.quantisation(p), codes)
+        return codes.astype(np.uint64)
     lo, scale = _quantisation(p)
     with np.errstate(over="ignore", invalid="ignore"):
         q = np.nan_to_num(np.floor((p - lo) * scale), nan=0.0, posinf=0.0, neginf=0.0)
@@ -75,7 +77,10 @@ def morton_order(points: np.ndarray) -> np.ndarray:
         from . import kernels
 
         p = np.ascontiguousarray(p)
-        return kernels.morton_permutation(p, *kernels.quantisation(p))
+        out = np.empty(n, np.int64)
+        kernels.morton_permutation(p, *kernels.quantisation(p), np.empty(n, np.uint64),
+                                   np.empty(n, np.uint64), out)
+        return out
     key = (morton_codes(p) << np.uint64(34)) | np.arange(n, dtype=np.uint64)
     return np.argsort(key)
 
@@ -87,7 +92,8 @@ def triangle_order(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     if use_compiled(triangles.shape[0]):
         from . import kernels
 
-        return morton_order(kernels.centroids(np.asarray(positions),
-                                              np.ascontiguousarray(triangles)))
+        centres = np.empty((triangles.shape[0], 3), np.float64)
+        kernels.centroids(np.asarray(positions), np.ascontiguousarray(triangles), centres)
+        return morton_order(centres)
     centroids = positions.astype(np.float64)[triangles].mean(axis=1)
     return morton_order(centroids)

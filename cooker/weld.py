@@ -23,13 +23,10 @@ def weld(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.nd
     if triangles.shape[0] == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64), 0
     if use_compiled(triangles.size):
-        from . import kernels
-
         first, inverse, distinct = group_records(vertices)
         # One pass: corners through the groups, collapsed triangles dropped, first-use order
         # (the groups' own order, where corners come triangle by triangle: no gather).
-        order, tri, kept, in_order = kernels.first_use(
-            inverse, np.ascontiguousarray(triangles), first.shape[0], True)
+        order, tri, kept, in_order = _first_use(inverse, triangles, first.shape[0], True)
         welded = distinct if in_order else take_rows(distinct, order)
         return welded, tri, int(triangles.shape[0] - kept)
     first, inverse = group_rows(vertices)
@@ -52,11 +49,8 @@ def compact_first_use(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.n
     if flat.size == 0:
         return vertices[:0], triangles.reshape(0, 3).astype(np.int64)
     if use_compiled(flat.size):
-        from . import kernels
-
         ids = np.arange(vertices.shape[0], dtype=np.int64)
-        order, tri, _, _ = kernels.first_use(
-            ids, np.ascontiguousarray(triangles).reshape(-1, 3), vertices.shape[0], False)
+        order, tri, _, _ = _first_use(ids, triangles.reshape(-1, 3), vertices.shape[0], False)
         return take_rows(vertices, order), tri
     first_pos = np.full(vertices.shape[0], np.iinfo(np.int64).max, dtype=np.int64)
     np.minimum.at(first_pos, flat, np.arange(flat.size, dtype=np.int64))
@@ -65,6 +59,20 @@ def compact_first_use(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.n
     remap = np.empty(vertices.shape[0], dtype=np.int64)
     remap[order] = np.arange(order.shape[0])
     return take_rows(vertices, order), remap[triangles]
+
+
+def _first_use(ids: np.ndarray, triangles: np.ndarray, groups: int, drop_collapsed: bool
+               ) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """`cooker.kernels.first_use` on arrays allocated here: (group of each output vertex,
+    (T', 3) int64 triangles, T', whether the groups are used in their own order)."""
+    from . import kernels
+
+    remap = np.full(groups, -1, dtype=np.int64)
+    order = np.empty(groups, dtype=np.int64)
+    out = np.empty((triangles.shape[0], 3), dtype=np.int64)
+    used, kept, in_order = kernels.first_use(ids, np.ascontiguousarray(triangles), drop_collapsed,
+                                             remap, order, out)
+    return order[:used], out[:kept], kept, in_order
 
 
 def take_rows(records: np.ndarray, index: np.ndarray) -> np.ndarray:

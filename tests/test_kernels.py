@@ -223,7 +223,10 @@ def test_radix_order_is_the_stable_argsort_at_every_digit() -> None:
     for keys in (rng.integers(0, 1 << 30, 100_000), rng.integers(0, 4, 100_000) << 20,
                  np.full(1000, (1 << 30) - 1), np.zeros(0, np.int64), np.array([5])):
         k = keys.astype(np.uint32)
-        assert np.array_equal(kernels.stable_radix_order(k), np.argsort(k, kind="stable"))
+        got = np.empty(len(k), np.int64)
+        kernels.stable_radix_order(k, np.empty(len(k), np.uint64), np.empty(len(k), np.uint64),
+                                   got)
+        assert np.array_equal(got, np.argsort(k, kind="stable"))
 
 
 # ------------------------------------------------------------------ world boxes
