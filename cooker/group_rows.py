@@ -16,10 +16,12 @@ Invariants:
   in full, and the rows of any run of equal hashes that holds different rows (a collision) are
   grouped by an exact sort of their bytes instead.
 Two implementations, one result: for large inputs (`use_compiled`) the compiled kernels of
-`cooker.kernels` hash every row (counting an upper bound of the distinct hashes on the way),
-group the hashes in one pass over an 8-byte-slot table sized once from that bound, and prove
-every row equal to its group's first row (a hash collision or a hostile input that
+`cooker.kernels` hash every row (noting a recent row of the same hash, and counting an upper
+bound of the distinct hashes on the way), group the rows in one pass (a row with such a recent
+row takes its group; the others probe an 8-byte-slot table sized once from that bound), and
+prove every row equal to its group's first row (a hash collision or a hostile input that
 exhausts the probe budget falls back to the sort below, so the result never rests on the hash).
+`group_records` also returns the distinct records, copied by that proving pass.
 Below that, and as that fallback, `group_rows_sorted`: a handful of whole-array numpy passes
 plus one sort of the hashes; its only Python loop runs over the row's 8-byte words.
 """
@@ -82,7 +84,9 @@ def group_records(records: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
         found = _group_compiled(words, records.dtype)
         if found is not None:
             return found
-    first, ids = group_rows(records)
+        first, ids = _group_sorted(words)  # unproven: sort, as group_rows does
+    else:
+        first, ids = group_rows(records)
     raw = np.ascontiguousarray(records).view(np.dtype((np.void, records.dtype.itemsize)))
     return first, ids, raw[first].view(records.dtype)
 

@@ -10,10 +10,11 @@ Invariants (each caller's module states what its results mean; these are the loo
 * Every kernel gives bit for bit what its numpy counterpart gives (tests/support/
   kernel_reference.py holds those): same float operations in the same order, IEEE semantics
   (no fastmath), so cooked files do not change.
-* `group_hashes` groups rows by their 64-bit hash alone; `rows_match` then proves every row
-  equal to its group's first row, and the caller falls back to an exact sort where it does not
-  (a collision) or where probing exceeded its budget (hostile hashes): exactness never rests
-  on the hash.
+* `group_hashes` groups rows by their hash alone (a recent row of the same 64-bit hash, else
+  a table entry of the same slot run and 32-bit tag); `rows_match` then proves every row equal
+  to its group's first row, and the caller falls back to an exact sort where it does not (a
+  collision) or where probing exceeded its budget (hostile hashes): exactness never rests on
+  the hash.
 * Outputs and temporaries of the input's size are allocated by the caller, in numpy: numpy
   asks the kernel for huge pages on large arrays and numba's allocator does not, and a fresh
   24 MB array of 4 KB pages costs ~15 ms of page faults on first touch (numpy's: ~2 ms). No
