@@ -12,7 +12,9 @@ of position per vertex for triangles) and writes the int64 permutation; world AA
 float32 boxes and a 4x4 float32 matrix and write two boxes. The destination is written
 before the timing (no page faults), while the kernels return fresh arrays: the bound is the
 stricter for it.
-The chart is time / bound.
+The chart is time / bound. Best of several: the repeats reuse memory the previous call freed,
+so the page faults of fresh arrays, which a one-shot cook pays, mostly do not show; run with
+``MALLOC_MMAP_THRESHOLD_=131072`` to make every large allocation fresh.
 Also the compiler's cost: a fresh process's first call with an empty cache (compiles) and with
 the cache that run wrote.
 

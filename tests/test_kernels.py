@@ -4,6 +4,8 @@ NaN, infinities, huge, signed zeros, degenerate, collapsed, duplicated, and host
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -61,22 +63,28 @@ def test_group_rows_equals_the_sort_on_duplicated_rows(path: str, seed: int, n: 
         assert _same(got[0], want[0]) and _same(got[1], want[1])
 
 
+def _one_hash_for_all(earlier_of: Callable[[int], np.ndarray]) -> Callable[..., int]:
+    """A stand-in for `kernels.row_hashes` giving every row hash 7 and, as each row's recent
+    row of that hash, ``earlier_of(N)``."""
+    def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
+        out.fill(7)
+        earlier[:] = earlier_of(len(earlier))
+        return 1
+    return row_hashes
+
+
 def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
-    """Every row hashing alike (a collision on every pair, found through the table or through
-    the recent rows), or a probe budget of 0 (the guard against hostile hashes piling onto one
-    slot): the compiled path must notice and sort."""
+    """Every row hashing alike (a collision on every pair, met through the table or through
+    the recent rows), two different rows built to one real hash, or a probe budget of 0 (the
+    guard against hostile hashes piling onto one slot): the compiled path must notice and
+    sort."""
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     v = _vertices(np.random.default_rng(3), 5000, 300)
     want = ref.group_rows(v)
-
-    def one_hash(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
-        out.fill(7)
-        earlier.fill(-1)
-        return 1
-
-    monkeypatch.setattr(kernels, "row_hashes", one_hash)
-    got = gr.group_rows(v)
-    assert _same(got[0], want[0]) and _same(got[1], want[1])
+    for earlier_of in (lambda n: np.full(n, -1), lambda n: np.arange(-1, n - 1)):
+        monkeypatch.setattr(kernels, "row_hashes", _one_hash_for_all(earlier_of))
+        got = gr.group_rows(v)
+        assert _same(got[0], want[0]) and _same(got[1], want[1])
     monkeypatch.undo()
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     # A real collision of the row hash, in consecutive rows: the recent-row shortcut and the
@@ -89,15 +97,6 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     assert earlier[1] == 0  # the shortcut points at a different row: the proof must catch it
     got = gr.group_rows(rows)
     assert got[0].tolist() == [0, 1] and got[1].tolist() == [0, 1] * 40
-
-    def previous_row_alike(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
-        out.fill(7)
-        earlier[:] = np.arange(-1, len(earlier) - 1)  # every row "hashes as the one before"
-        return 1
-
-    monkeypatch.setattr(kernels, "row_hashes", previous_row_alike)
-    got = gr.group_rows(v)
-    assert _same(got[0], want[0]) and _same(got[1], want[1])
     monkeypatch.undo()
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     monkeypatch.setattr(gr, "PROBE_BUDGET_PER_ROW", 0)
