@@ -5,7 +5,16 @@ dedup) on 1M-element inputs: the compiled kernel's time, the cooker's numpy path
 the thresholds (forced by tests/support/kernel_reference.py, timed in the same run), and the
 bound: one pass that reads the kernel's input bytes and writes its output bytes (``np.copyto``
 of the output size plus a read-only reduction over the rest of the input), best of several.
-The chart is time / bound.
+Those bytes are what each kernel must at least touch: the weld reads every packed vertex and
+triangle and writes the welded vertices and triangles; row grouping reads the rows and writes
+ids (N) and first rows (G), int64; Morton order reads the points (the triangles and 12 bytes
+of position per vertex for triangles) and writes the int64 permutation; world AABBs read two
+float32 boxes and a 4x4 float32 matrix and write two boxes. The destination is written
+before the timing (no page faults), while the kernels return fresh arrays: the bound is the
+stricter for it.
+The chart is time / bound. Best of several: the repeats reuse memory the previous call freed,
+so the page faults of fresh arrays, which a one-shot cook pays, mostly do not show; run with
+``MALLOC_MMAP_THRESHOLD_=131072`` to make every large allocation fresh.
 Also the compiler's cost: a fresh process's first call with an empty cache (compiles) and with
 the cache that run wrote.
 
@@ -96,18 +105,21 @@ def _cases(n_tris: int, n_inst: int) -> list[dict]:
     pos = wv["position"]
     lo, hi, m, key = _instances(n_inst, rng)
     centres = (lo.astype(np.float64) + hi) * 0.5
-    perm = order.triangle_order(pos, wt)
+    ordered = wt[order.triangle_order(pos, wt)]  # as the order stage hands them back
+    # group_rows writes ids (N int64) and first (G int64): the bound writes those bytes.
+    weld_groups = ref.group_rows(v)[0].shape[0]
+    tlas_groups = ref.group_rows(key)[0].shape[0]
     return [
         dict(name="weld", fast=lambda: weld.weld(v, tri), slow=lambda: ref.weld(v, tri),
              n=tri.shape[0], in_bytes=v.nbytes + tri.nbytes, out_bytes=wv.nbytes + wt.nbytes),
         dict(name="group_rows (weld's vertices)", fast=lambda: group_rows.group_rows(v),
              slow=lambda: ref.group_rows(v), n=v.shape[0], in_bytes=v.nbytes,
-             out_bytes=16 * v.shape[0]),
+             out_bytes=8 * (v.shape[0] + weld_groups)),
         dict(name="triangle Morton order", fast=lambda: order.triangle_order(pos, wt),
              slow=lambda: ref.triangle_order(pos, wt), n=wt.shape[0],
              in_bytes=wt.nbytes + pos.shape[0] * 12, out_bytes=8 * wt.shape[0]),
-        dict(name="first-use renumber", fast=lambda: weld.compact_first_use(wv, wt[perm]),
-             slow=lambda: ref.compact_first_use(wv, wt[perm]), n=wt.shape[0],
+        dict(name="first-use renumber", fast=lambda: weld.compact_first_use(wv, ordered),
+             slow=lambda: ref.compact_first_use(wv, ordered), n=wt.shape[0],
              in_bytes=wt.nbytes + wv.nbytes, out_bytes=wt.nbytes + wv.nbytes),
         dict(name="instance Morton order", fast=lambda: order.morton_order(centres),
              slow=lambda: ref.morton_order(centres), n=n_inst, in_bytes=centres.nbytes,
@@ -117,7 +129,7 @@ def _cases(n_tris: int, n_inst: int) -> list[dict]:
              in_bytes=lo.nbytes + hi.nbytes + m.nbytes, out_bytes=lo.nbytes + hi.nbytes),
         dict(name="TLAS dedup", fast=lambda: group_rows.group_rows(key),
              slow=lambda: ref.group_rows(key), n=n_inst, in_bytes=key.nbytes,
-             out_bytes=16 * n_inst),
+             out_bytes=8 * (n_inst + tlas_groups)),
     ]
 
 

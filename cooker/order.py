@@ -50,7 +50,9 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
         from . import kernels
 
         p = np.ascontiguousarray(p)
-        return kernels.morton_keys(p, *kernels.quantisation(p)).astype(np.uint64)
+        codes = np.empty(p.shape[0], np.uint32)
+        kernels.morton_keys(p, *kernels.quantisation(p), codes)
+        return codes.astype(np.uint64)
     lo, scale = _quantisation(p)
     with np.errstate(over="ignore", invalid="ignore"):
         q = np.nan_to_num(np.floor((p - lo) * scale), nan=0.0, posinf=0.0, neginf=0.0)
@@ -62,19 +64,23 @@ def morton_codes(points: np.ndarray) -> np.ndarray:
 def morton_order(points: np.ndarray) -> np.ndarray:
     """Stable permutation that sorts `points` along the Morton curve.
 
-    Compiled: a stable LSD radix sort of the 30-bit codes (three 10-bit passes). numpy: the sort
-    key is (code << 34) | input position, unique per element, so numpy's fast unstable sort
-    gives exactly the stable order (a stable sort is ~4x slower here).
+    Both sort the key (code << 34) | input position, unique per element, so an unstable order
+    of keys is exactly the stable order of codes. Compiled: the codes and keys in one pass, then
+    LSD radix passes of 10 bits moving one uint64 each (`cooker.kernels.morton_permutation`).
+    numpy: its fast unstable sort (a stable sort is ~4x slower here).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = p.shape[0]
+    if n >= 1 << 34:
+        return np.argsort(morton_codes(p), kind="stable")
     if use_compiled(n):
         from . import kernels
 
         p = np.ascontiguousarray(p)
-        return kernels.stable_radix_order(kernels.morton_keys(p, *kernels.quantisation(p)))
-    if n >= 1 << 34:
-        return np.argsort(morton_codes(p), kind="stable")
+        out = np.empty(n, np.int64)
+        kernels.morton_permutation(p, *kernels.quantisation(p), np.empty(n, np.uint64),
+                                   np.empty(n, np.uint64), out)
+        return out
     key = (morton_codes(p) << np.uint64(34)) | np.arange(n, dtype=np.uint64)
     return np.argsort(key)
 
@@ -86,7 +92,8 @@ def triangle_order(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     if use_compiled(triangles.shape[0]):
         from . import kernels
 
-        return morton_order(kernels.centroids(np.asarray(positions),
-                                              np.ascontiguousarray(triangles)))
+        centres = np.empty((triangles.shape[0], 3), np.float64)
+        kernels.centroids(np.asarray(positions), np.ascontiguousarray(triangles), centres)
+        return morton_order(centres)
     centroids = positions.astype(np.float64)[triangles].mean(axis=1)
     return morton_order(centroids)

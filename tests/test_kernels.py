@@ -4,6 +4,8 @@ NaN, infinities, huge, signed zeros, degenerate, collapsed, duplicated, and host
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -61,15 +63,40 @@ def test_group_rows_equals_the_sort_on_duplicated_rows(path: str, seed: int, n: 
         assert _same(got[0], want[0]) and _same(got[1], want[1])
 
 
+def _one_hash_for_all(earlier_of: Callable[[int], np.ndarray]) -> Callable[..., int]:
+    """A stand-in for `kernels.row_hashes` giving every row hash 7 and, as each row's recent
+    row of that hash, ``earlier_of(N)``."""
+    def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
+        out.fill(7)
+        earlier[:] = earlier_of(len(earlier))
+        return 1
+    return row_hashes
+
+
 def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
-    """Every row hashing alike (a collision on every pair), or a probe budget of 0 (the guard
-    against hostile hashes piling onto one slot): the compiled path must notice and sort."""
+    """Every row hashing alike (a collision on every pair, met through the table or through
+    the recent rows), two different rows built to one real hash, or a probe budget of 0 (the
+    guard against hostile hashes piling onto one slot): the compiled path must notice and
+    sort."""
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     v = _vertices(np.random.default_rng(3), 5000, 300)
     want = ref.group_rows(v)
-    monkeypatch.setattr(kernels, "row_hashes", lambda words, out: out.fill(7))
-    got = gr.group_rows(v)
-    assert _same(got[0], want[0]) and _same(got[1], want[1])
+    for earlier_of in (lambda n: np.full(n, -1), lambda n: np.arange(-1, n - 1)):
+        monkeypatch.setattr(kernels, "row_hashes", _one_hash_for_all(earlier_of))
+        got = gr.group_rows(v)
+        assert _same(got[0], want[0]) and _same(got[1], want[1])
+    monkeypatch.undo()
+    monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
+    # A real collision of the row hash, in consecutive rows: the recent-row shortcut and the
+    # table both see one hash for two different rows.
+    a = np.arange(1, 8, dtype=np.uint64)
+    rows = np.stack([a, _colliding_row(a)] * 40)
+    hashes, earlier = np.empty(len(rows), np.uint64), np.empty(len(rows), np.int64)
+    kernels.row_hashes(rows, hashes, earlier)
+    assert hashes[0] == hashes[1] and not np.array_equal(rows[0], rows[1])
+    assert earlier[1] == 0  # the shortcut points at a different row: the proof must catch it
+    got = gr.group_rows(rows)
+    assert got[0].tolist() == [0, 1] and got[1].tolist() == [0, 1] * 40
     monkeypatch.undo()
     monkeypatch.setattr(gr, "COMPILED_MIN_ROWS", 1)
     monkeypatch.setattr(gr, "PROBE_BUDGET_PER_ROW", 0)
@@ -78,10 +105,49 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     # The kernel itself gives up past its budget rather than probing on.
     words = gr._row_words((v,))
     hashes = np.zeros(len(v), np.uint64)
-    hashes[:] = np.arange(len(v), dtype=np.uint64) << np.uint64(40)  # distinct, one slot run
-    first, ids = np.empty(len(v), np.int64), np.empty(len(v), np.int64)
-    assert kernels.group_hashes(hashes, first, ids, 8 * len(v)) == -1
-    assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)))
+    i = np.arange(len(v), dtype=np.uint64)
+    hashes[:] = (i << np.uint64(40)) | i  # distinct hashes and tags, a few long slot runs
+    first, ids = np.empty(len(v), np.int64), np.full(len(v), -1, np.int64)
+    table = np.zeros(1 << 14, np.uint64)
+    assert kernels.group_hashes(hashes, table, first, ids, 8 * len(v)) == -1
+    # More distinct hashes than the table was sized for (half its slots): it gives up too.
+    table = np.zeros(1 << 10, np.uint64)
+    ids.fill(-1)
+    spread = np.arange(len(v), dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    assert kernels.group_hashes(spread, table, first, ids, 8 * len(v)) == -1
+    assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)), words[:0])
+
+
+_MASK = (1 << 64) - 1
+
+
+def _word_mix(x: int, k: int) -> int:
+    """Word k's term of `kernels.row_hashes`' sum, in Python integers."""
+    x = (x + int(kernels._MIX_WORDS[k])) & _MASK
+    x ^= x >> 32
+    x = (x * int(kernels._M1)) & _MASK
+    return x ^ (x >> 29)
+
+
+def _word_unmix(y: int, k: int) -> int:
+    """The word whose term is y (each step of the term is a bijection)."""
+    x = y
+    for _ in range(3):  # x ^ (x >> 29) undone: three rounds cover 64 bits
+        x = y ^ (x >> 29)
+    x = (x * pow(int(kernels._M1), -1, 1 << 64)) & _MASK
+    x ^= x >> 32
+    return (x - int(kernels._MIX_WORDS[k])) & _MASK
+
+
+def _colliding_row(row: np.ndarray) -> np.ndarray:
+    """A different row of uint64 words with `row`'s hash: word 0 changed, word 1 chosen so
+    that the sum of the words' terms (all the hash depends on) stays the same."""
+    w0, w1 = int(row[0]), int(row[1])
+    new0 = (w0 + 1) & _MASK
+    term1 = (_word_mix(w0, 0) + _word_mix(w1, 1) - _word_mix(new0, 0)) & _MASK
+    out = row.copy()
+    out[0], out[1] = new0, _word_unmix(term1, 1)
+    return out
 
 
 @CASES
@@ -95,6 +161,9 @@ def test_weld_equals_the_numpy_weld(path: str, seed: int, t: int, distinct: int)
     tri[collapse, 1] = tri[collapse, 0]
     got, want = weld.weld(v, tri), ref.weld(v, tri)
     assert _same(got[0], want[0]) and _same(got[1], want[1]) and got[2] == want[2]
+    corners = np.arange(3 * t).reshape(t, 3)  # listed triangle by triangle: first use in order
+    got, want_c = weld.weld(v, corners), ref.weld(v, corners)
+    assert _same(got[0], want_c[0]) and _same(got[1], want_c[1]) and got[2] == want_c[2]
     shuffled = want[1][rng.permutation(len(want[1]))]  # as the order stage hands it back
     a, b = weld.compact_first_use(want[0], shuffled), ref.compact_first_use(want[0], shuffled)
     assert _same(a[0], b[0]) and _same(a[1], b[1])
@@ -153,7 +222,10 @@ def test_radix_order_is_the_stable_argsort_at_every_digit() -> None:
     for keys in (rng.integers(0, 1 << 30, 100_000), rng.integers(0, 4, 100_000) << 20,
                  np.full(1000, (1 << 30) - 1), np.zeros(0, np.int64), np.array([5])):
         k = keys.astype(np.uint32)
-        assert np.array_equal(kernels.stable_radix_order(k), np.argsort(k, kind="stable"))
+        got = np.empty(len(k), np.int64)
+        kernels.stable_radix_order(k, np.empty(len(k), np.uint64), np.empty(len(k), np.uint64),
+                                   got)
+        assert np.array_equal(got, np.argsort(k, kind="stable"))
 
 
 # ------------------------------------------------------------------ world boxes
