@@ -337,6 +337,23 @@ HSCENE_STATIC_ASSERT(offsetof(hscene_push_constants, geometry_info) == 16, "hsce
 HSCENE_STATIC_ASSERT(offsetof(hscene_push_constants, count) == 24, "hscene_push_constants.count offset");
 HSCENE_STATIC_ASSERT(offsetof(hscene_push_constants, width) == 28, "hscene_push_constants.width offset");
 
+/* TLAS_PATCH_PUSH_DTYPE: 32 bytes. */
+typedef struct hscene_tlas_patch_push {
+    uint64_t instances;                      /* offset 0, 8 bytes */
+    uint64_t addresses;                      /* offset 8, 8 bytes */
+    uint32_t instance_count;                 /* offset 16, 4 bytes */
+    uint32_t stride_words;                   /* offset 20, 4 bytes */
+    uint32_t field_word;                     /* offset 24, 4 bytes */
+    uint32_t pad;                            /* offset 28, 4 bytes */
+} hscene_tlas_patch_push;
+HSCENE_STATIC_ASSERT(sizeof(hscene_tlas_patch_push) == 32, "hscene_tlas_patch_push size");
+HSCENE_STATIC_ASSERT(offsetof(hscene_tlas_patch_push, instances) == 0, "hscene_tlas_patch_push.instances offset");
+HSCENE_STATIC_ASSERT(offsetof(hscene_tlas_patch_push, addresses) == 8, "hscene_tlas_patch_push.addresses offset");
+HSCENE_STATIC_ASSERT(offsetof(hscene_tlas_patch_push, instance_count) == 16, "hscene_tlas_patch_push.instance_count offset");
+HSCENE_STATIC_ASSERT(offsetof(hscene_tlas_patch_push, stride_words) == 20, "hscene_tlas_patch_push.stride_words offset");
+HSCENE_STATIC_ASSERT(offsetof(hscene_tlas_patch_push, field_word) == 24, "hscene_tlas_patch_push.field_word offset");
+HSCENE_STATIC_ASSERT(offsetof(hscene_tlas_patch_push, pad) == 28, "hscene_tlas_patch_push.pad offset");
+
 /* An open scene: typed views of every section, valid until hscene_close. */
 typedef struct hscene_file {
     const hscene_header *header;
