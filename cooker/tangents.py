@@ -15,21 +15,28 @@ Invariants of the output (C, 4) float32: xyz unit length (within 1e-6), orthogon
 corner's normal (within 1e-5 for unit normals), w exactly +1.0 or -1.0, never NaN or zero.
 A last Gram-Schmidt step against the normalised normal runs in float64 on every result; on
 exact-method output it is a no-op to float32 rounding (that output is already projected).
+That step and the fallback are one compiled pass (`_finish`) holding each corner's float64
+values in registers: numpy's whole-array form of the same arithmetic made eight float64
+temporaries of the mesh's size and took a third of the stage's time. Its operations run in
+numpy's order (sums of three terms left to right, as ``add.reduce`` along a row adds), so the
+output is the same bits.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from cooker import mikktspace
-from cooker.basis import orthonormal_tangents
+from cooker.basis import frame
 from cooker.tangents_lengyel import lengyel_tangents
+from runtime.jit import jit
 
 METHODS = ("mikktspace", "fast")
 _MIN_LEN = 1e-6  # a projected tangent shorter than this (relative) is treated as unusable
-_BLOCK = 1 << 16  # corners per block of the final elementwise pass (keeps temporaries in cache)
+_frame = jit(frame)  # cooker.basis's fallback formula, compiled for one normal at a time
 
 
 @dataclass(frozen=True)
@@ -74,26 +81,21 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
     c = p.shape[0]
     if method == "mikktspace":
         r = mikktspace.generate(p, n, uv)
-        xyz = r.tangent
-        w = np.where(r.orient, -1.0, 1.0)  # glTF's sign is the negated raw MikkTSpace sign
-        ok = r.valid
+        xyz, negative, ok = r.tangent, r.orient, r.valid  # glTF's w is the negated raw sign
         extra = dict(degenerate_triangles=r.degenerate_triangles,
                      zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
                      ordered_groups=r.ordered_groups, split_corners=r.split_corners)
     elif method == "fast":
         xyz, w, ok, n_vertices = lengyel_tangents(p, n, uv)
+        negative = w < 0.0
         extra = dict(degenerate_triangles=0, zero_uv_area_triangles=0, groups=n_vertices,
                      ordered_groups=0, split_corners=0)
     else:
         raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
 
     out = np.empty((c, 4), dtype=np.float32)
-    fallback = 0
-    for lo in range(0, c, _BLOCK):  # elementwise, in cache-sized blocks of corners
-        hi = min(lo + _BLOCK, c)
-        out[lo:hi], fb = _finish(xyz[lo:hi], w[lo:hi], ok[lo:hi], n[lo:hi])
-        fallback += fb
-    stats = TangentStats(method=method, corners=c, fallback_corners=fallback, **extra)
+    fallback = _finish(xyz, negative, ok, n, out)
+    stats = TangentStats(method=method, corners=c, fallback_corners=int(fallback), **extra)
     return out, stats
 
 
@@ -103,26 +105,35 @@ def corner_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
     return corner_tangents_with_stats(positions, normals, uvs, method)[0]
 
 
-def _finish(xyz: np.ndarray, w: np.ndarray, ok: np.ndarray,
-            n: np.ndarray) -> tuple[np.ndarray, int]:
-    """Gram-Schmidt against the normalised normal in float64, fallback where unusable.
+@jit
+def _finish(xyz, negative, ok, n, out):
+    """Gram-Schmidt of xyz against the normalised normal in float64, the fallback where the
+    result is unusable; writes out (C, 4) float32 (w = -1 where `negative`, else +1; +1 on the
+    fallback) and returns how many corners fell back.
 
-    Returns the (B, 4) float32 tangents of one block and how many corners fell back.
+    A corner is usable where `ok`, the normal has a finite nonzero length and the projection is
+    finite and longer than _MIN_LEN. The fallback is `frame` of the normalised normal, or of +Z
+    where that is not finite. Divisions run only where they are defined (numba raises on a
+    division by zero, numpy gave inf or NaN that the fallback then replaced).
     """
-    nd = n.astype(np.float64)
-    nlen = np.linalg.norm(nd, axis=1)
-    nu = nd / np.where(nlen > 0, nlen, 1.0)[:, None]
-    xyz = xyz.astype(np.float64)
-    proj = xyz - nu * np.sum(nu * xyz, axis=1, keepdims=True)
-    plen = np.linalg.norm(proj, axis=1)
-    ok = ok & np.isfinite(plen) & (plen > _MIN_LEN) & np.isfinite(nlen) & (nlen > 0)
-    out = np.empty((xyz.shape[0], 4), dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out[:, :3] = proj / plen[:, None]
-    out[:, 3] = w
-    fb = ~ok
-    if fb.any():
-        safe_n = np.where((np.isfinite(nu).all(axis=1) & (nlen > 0))[:, None], nu,
-                          np.array([0.0, 0.0, 1.0]))
-        out[fb] = orthonormal_tangents(safe_n[fb]).astype(np.float64)
-    return out.astype(np.float32), int(fb.sum())
+    fallback = 0
+    for i in range(n.shape[0]):
+        n0, n1, n2 = np.float64(n[i, 0]), np.float64(n[i, 1]), np.float64(n[i, 2])
+        nlen = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        den = nlen if nlen > 0.0 else 1.0
+        u0, u1, u2 = n0 / den, n1 / den, n2 / den
+        x0, x1, x2 = np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), np.float64(xyz[i, 2])
+        d = u0 * x0 + u1 * x1 + u2 * x2
+        p0, p1, p2 = x0 - u0 * d, x1 - u1 * d, x2 - u2 * d
+        plen = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+        if (ok[i] and math.isfinite(plen) and plen > _MIN_LEN and math.isfinite(nlen)
+                and nlen > 0.0):
+            out[i, 0], out[i, 1], out[i, 2] = p0 / plen, p1 / plen, p2 / plen
+            out[i, 3] = -1.0 if negative[i] else 1.0
+            continue
+        if not (nlen > 0.0 and math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):
+            u0, u1, u2 = 0.0, 0.0, 1.0
+        out[i, 0], out[i, 1], out[i, 2] = _frame(u0, u1, u2)
+        out[i, 3] = 1.0
+        fallback += 1
+    return fallback

@@ -13,6 +13,8 @@ import time
 import numpy as np
 import pytest
 
+from cooker import tangents
+from cooker.basis import orthonormal_tangents
 from cooker.tangents import corner_tangents, corner_tangents_with_stats
 from tests.support.meshes import plane_grid
 
@@ -160,6 +162,51 @@ def test_non_finite_input_never_leaks(method):
     uv[5] = np.inf
     tan = corner_tangents(p, n, uv, method)
     assert_contract(tan, n)
+
+
+def _finish_as_arrays(xyz, negative, ok, n):
+    """The final pass as whole-array float64 numpy, the statement the compiled pass follows."""
+    nd = n.astype(np.float64)
+    nlen = np.linalg.norm(nd, axis=1)
+    nu = nd / np.where(nlen > 0, nlen, 1.0)[:, None]
+    x = xyz.astype(np.float64)
+    proj = x - nu * np.sum(nu * x, axis=1, keepdims=True)
+    plen = np.linalg.norm(proj, axis=1)
+    ok = ok & np.isfinite(plen) & (plen > 1e-6) & np.isfinite(nlen) & (nlen > 0)
+    out = np.empty((x.shape[0], 4), dtype=np.float64)
+    out[:, :3] = proj / plen[:, None]
+    out[:, 3] = np.where(negative, -1.0, 1.0)
+    safe = np.where((np.isfinite(nu).all(axis=1) & (nlen > 0))[:, None], nu, [0.0, 0.0, 1.0])
+    out[~ok] = orthonormal_tangents(safe[~ok])
+    return out.astype(np.float32), int((~ok).sum())
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])  # exact method's xyz, fast's
+def test_final_pass_is_the_float64_array_statement_bit_for_bit(dtype):
+    rng = np.random.default_rng(3)
+    c = 20_000
+    n = (rng.normal(size=(c, 3)) * rng.choice([1e-3, 1.0, 1e3], (c, 1))).astype(np.float32)
+    # Half the tangents lie almost along their normal (1e4 along, 1e-5 to 1e-3 off it), so
+    # the projection cancels and the last bit of every float64 step shows in the float32 result.
+    unit = n / np.linalg.norm(n.astype(np.float64), axis=1, keepdims=True)
+    off = np.cross(unit, rng.normal(size=(c, 3)))
+    off /= np.linalg.norm(off, axis=1, keepdims=True)
+    x = np.where((np.arange(c) < c // 2)[:, None],
+                 1e4 * unit + 10.0 ** rng.uniform(-5, -3, (c, 1)) * off, rng.normal(size=(c, 3)))
+    hostile = np.float32([0.0, -0.0, np.nan, np.inf, -np.inf, 1e-30, 1e-45, 3e38])
+    for a in (n, x):
+        hit = rng.random(a.shape) < 0.03
+        a[hit] = rng.choice(hostile, int(hit.sum()))
+    x = x.astype(dtype)
+    x[rng.random(c) < 0.02] *= dtype(1e-7)  # projections around the usable length
+    negative, ok = rng.random(c) < 0.5, rng.random(c) < 0.9
+    out = np.empty((c, 4), np.float32)
+    fallback = tangents._finish(x, negative, ok, n, out)
+    with np.errstate(all="ignore"):
+        want, want_fallback = _finish_as_arrays(x, negative, ok, n)
+    assert want_fallback > 0.1 * c, "the fallback must be exercised for this to mean anything"
+    assert fallback == want_fallback
+    assert out.tobytes() == want.tobytes()
 
 
 @pytest.mark.parametrize("method", METHODS)
