@@ -65,6 +65,14 @@ the plane of that corner's normal; rows where ``valid`` is False carry the refer
 its fallback). No Python loop runs per triangle or corner; the only Python loop (step 5 with
 GWA triangles) runs per group adjacent to a GWA triangle.
 
+Memory: the working set is what bounds a cook's peak, so it is kept to about 40 bytes a corner
+beyond the input's 32 (it was 122). Corner and vertex indices are int32 below 2^30 corners
+(int64 beyond, `_index_dtype`); edge keys are sorted one vertex's bucket at a time; the
+union-find forest becomes the group array in place; step 6's projected derivatives are made
+one group at a time into scratch of the largest group's size, never as (C, 3) arrays; the
+corner angles overwrite their cosines; and each step's inputs are released as soon as no
+later step reads them.
+
 Known deviation: the reference's edge sort leaves its last run of equal minimum vertex index
 unsorted by the second index (a loop-bound quirk), which can in rare meshes miss a neighbour
 pair among the edges of one vertex; this module pairs those edges. Measured against the oracle
@@ -128,24 +136,45 @@ def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
         raise ValueError("positions, normals, uvs must have the same 3*T rows")
     thr = _thres_cos(angular_threshold_deg)
 
+    # Each step's inputs are dropped as soon as no later step reads them (`del`): the peak is
+    # the largest set of per-corner arrays alive at once, not their sum.
     ids = _weld(p, nrm, uv)  # step 1
     deg = _degenerate(p)  # step 2
+    n_deg = int(deg.sum())
     os_n, ot_n, orient_t, gwa_t = _triangle_frames(p, uv, deg)  # step 3
     lu, lv = _pair_edges(ids, deg)  # step 4: links between corners of one welded vertex
+    if not n_deg:
+        del ids  # only the degenerate copy (below) reads the weld again
     root = _components(lu, lv, orient_t, gwa_t, deg)  # step 5 without GWA triangles
     group, group_orient, ordered = _groups(root, orient_t, gwa_t, deg, lu, lv)
-    # Step 6: projected per-corner derivatives and angle weights, then sub-group sums.
-    proj_os, proj_ot, cos = _corner_terms(os_n, ot_n, p, nrm)
-    # arccos in numpy, as before compilation: libm and numpy's own arccos may differ in the
-    # last bit, and the weight's float64 bits reach the output.
-    angle = np.arccos(cos.astype(np.float64)).astype(np.float32)
+    del root, lu, lv
+    # Step 6: per-corner angle weights, then sub-group sums of the projected derivatives.
+    angle = _corner_cos(p, nrm)
+    _arccos_in_place(angle)
     tangent, valid, orient, n_groups, split = _accumulate(
-        group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, thr <= _ANTIPODAL_THR)
-    _copy_degenerate(ids, deg, tangent, orient, valid)
+        group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, thr <= _ANTIPODAL_THR)
+    del group, group_orient, os_n, ot_n, angle
+    if n_deg:
+        _copy_degenerate(ids, deg, tangent, orient, valid)
     return MikkResult(tangent=tangent, orient=orient, valid=valid,
-                      degenerate_triangles=int(deg.sum()),
+                      degenerate_triangles=n_deg,
                       group_with_any_triangles=int(gwa_t.sum()), groups=int(n_groups),
                       ordered_groups=int(ordered), split_corners=int(split))
+
+
+def _index_dtype(c: int) -> type[np.signedinteger]:
+    """The dtype of corner and vertex indices for c corners: int32, half the memory of int64,
+    where every index and every sum of two (n_comp + corner in `_replay_gwa_groups`) fits."""
+    return np.int32 if c < 1 << 30 else np.int64
+
+
+def _arccos_in_place(cos: np.ndarray) -> None:
+    """cos (C,) float32 becomes the angle, arccos in float64 rounded to float32, a block at a
+    time (no whole-mesh float64 copy). numpy's arccos, as before compilation: libm's and numpy's
+    may differ in the last bit, and the weight's float64 bits reach the output."""
+    block = 1 << 16
+    for lo in range(0, cos.size, block):
+        cos[lo:lo + block] = np.arccos(cos[lo:lo + block].astype(np.float64))
 
 
 def _groups(root: np.ndarray, orient_t: np.ndarray, gwa_t: np.ndarray, deg: np.ndarray,
@@ -158,22 +187,24 @@ def _groups(root: np.ndarray, orient_t: np.ndarray, gwa_t: np.ndarray, deg: np.n
     """
     c = root.size
     orient_c = np.repeat(orient_t, 3)
-    gwa_c = np.repeat(gwa_t, 3)
-    seeded = root >= 0
-    if not gwa_c.any():
+    if not gwa_t.any():
         return root, orient_c, 0
-    comp_seed = np.flatnonzero(root == np.arange(c))  # smallest corner of each component
+    comp_seed = np.flatnonzero(root == np.arange(c, dtype=root.dtype))  # smallest corner each
     n_comp = comp_seed.size
     if n_comp == 0:
         return root, orient_c, 0
-    relabel = np.full(c, -1, dtype=np.int64)
+    gwa_c = np.repeat(gwa_t, 3)
+    seeded = root >= 0
+    relabel = np.full(c, -1, dtype=root.dtype)
     relabel[comp_seed] = np.arange(n_comp)
-    comp = np.full(c, -1, dtype=np.int64)
+    comp = np.full(c, -1, dtype=root.dtype)
     comp[seeded] = relabel[root[seeded]]
+    del relabel
     comp_orient = orient_c[comp_seed]
+    del orient_c
     comp_group, gwa_group, ordered = _replay_gwa_groups(
         comp, n_comp, comp_orient, comp_seed, gwa_c & ~np.repeat(deg, 3), lu, lv)
-    group = np.full(c, -1, dtype=np.int64)
+    group = np.full(c, -1, dtype=root.dtype)
     group[seeded] = comp_group[comp[seeded]]
     group[gwa_c] = gwa_group[gwa_c]
     return group, comp_orient, ordered
@@ -238,13 +269,16 @@ def _probe(table, log2, h):
 
 
 def _weld(p: np.ndarray, n: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(C,) int64 vertex id per corner: equal iff position, normal and uv compare equal.
+    """(C,) vertex id per corner (`_index_dtype`): equal iff position, normal and uv compare
+    equal.
 
     The reference's float compare, on bits: -0.0 is folded into +0.0 (so the two are one
     value), and a corner with any NaN is never equal to another (it gets an id of its own,
     past the others). Ids count from 0 in order of first appearance.
     """
-    return _weld_bits(p.view(np.uint32), n.view(np.uint32), uv.view(np.uint32))
+    ids = np.empty(p.shape[0], _index_dtype(p.shape[0]))
+    _weld_bits(p.view(np.uint32), n.view(np.uint32), uv.view(np.uint32), ids)
+    return ids
 
 
 @jit
@@ -263,18 +297,21 @@ def _lookup(table, mask, s, h, pb, nb, ub, vkey, i):
 
 
 @jit
-def _weld_bits(pb, nb, ub):
-    """`_weld` on the floats' bits: an open-addressing table (linear probing) whose slots hold
-    a vertex's hash in the high 32 bits and its id + 1 in the low 32 (0: empty), so a probe
-    reads one word; kept at most half full (doubled past that).
+def _weld_bits(pb, nb, ub, ids):
+    """`_weld` on the floats' bits, into ids: an open-addressing table (linear probing) whose
+    slots hold a vertex's hash in the high 32 bits and its id + 1 in the low 32 (0: empty), so
+    a probe reads one word; kept at most half full (doubled past that).
 
     The whole table is too large for the cache, and each probe there is a cache miss. But a
     mesh's corners of one vertex usually lie near each other in corner order, so a small
     direct-mapped table of recently seen vertices (`_RECENT_LOG2` slots, indexed by the
     hash's low bits) answers most look-ups first; only its misses probe the whole table.
+
+    Each vertex keeps a copy of its key (32 bytes a vertex, one cache line's half per
+    comparison): reading the key back from its first corner instead (three arrays) saved
+    that memory but made the weld 1.2x slower, and the weld's working set is below step 6's.
     """
     c = pb.shape[0]
-    ids = np.empty(c, np.int64)
     vkey = np.empty((c, 8), np.uint32)  # per vertex id: its key (pages touched as filled)
     log2 = 10
     while (2 << log2) < c:
@@ -315,7 +352,6 @@ def _weld_bits(pb, nb, ub):
             if ids[i] < 0:
                 ids[i] = n_v
                 n_v += 1
-    return ids
 
 
 @jit
@@ -418,7 +454,7 @@ def _edge_lists(ids, deg):
     n_v = 0
     for i in range(c):
         n_v = max(n_v, ids[i] + 1)
-    start = np.zeros(n_v + 1, np.int64)
+    start = np.zeros(n_v + 1, ids.dtype)
     for e in range(c):
         if not deg[e // 3]:
             nxt = e + 1 if e % 3 < 2 else e - 2
@@ -426,7 +462,7 @@ def _edge_lists(ids, deg):
     for v in range(n_v):
         start[v + 1] += start[v]
     fill = start[:-1].copy()
-    use = np.empty(start[n_v], np.int64)
+    use = np.empty(start[n_v], ids.dtype)
     for e in range(c):
         if not deg[e // 3]:
             nxt = e + 1 if e % 3 < 2 else e - 2
@@ -442,35 +478,36 @@ def _pair_edges(ids, deg):
 
     Within a bucket of `_edge_lists`, uses are ordered by (other id, direction, corner): the
     reference's pairing of the k-th reverse use of an edge (id a > id b) with its k-th forward
-    use. Reverse use r and forward use f link r with next(f) and next(r) with f.
+    use. Reverse use r and forward use f link r with next(f) and next(r) with f. Each bucket
+    is sorted and paired in turn, in a scratch array of the largest bucket's size.
     """
     start, use = _edge_lists(ids, deg)
     m = use.size
-    keys = np.empty(m, np.int64)
+    largest = 0
+    for v in range(start.size - 1):
+        largest = max(largest, start[v + 1] - start[v])
+    keys = np.empty(largest, np.int64)
+    lu = np.empty(m, ids.dtype)
+    lv = np.empty(m, ids.dtype)
+    n_links = 0
     for v in range(start.size - 1):
         lo, hi = start[v], start[v + 1]
         k = hi - lo
         for j in range(lo, hi):
             e = use[j]
             nxt = e + 1 if e % 3 < 2 else e - 2
-            other = max(ids[e], ids[nxt])
+            other = np.int64(max(ids[e], ids[nxt]))
             fwd = 1 if ids[e] < ids[nxt] else 0
-            keys[j] = (2 * other + fwd) * k + (j - lo)
-        _sort_small(keys, lo, hi)
-    lu = np.empty(m, np.int64)
-    lv = np.empty(m, np.int64)
-    n_links = 0
-    for v in range(start.size - 1):
-        lo, hi = start[v], start[v + 1]
-        k = hi - lo
-        j = lo
-        while j < hi:  # one run per (other id): reverse uses first, then forward
+            keys[j - lo] = (2 * other + fwd) * k + (j - lo)
+        _sort_small(keys, 0, k)
+        j = 0
+        while j < k:  # one run per (other id): reverse uses first, then forward
             run = keys[j] // (2 * k)
             n_rev = 0
-            while j + n_rev < hi and keys[j + n_rev] // k == 2 * run:
+            while j + n_rev < k and keys[j + n_rev] // k == 2 * run:
                 n_rev += 1
             n_fwd = 0
-            while j + n_rev + n_fwd < hi and keys[j + n_rev + n_fwd] // k == 2 * run + 1:
+            while j + n_rev + n_fwd < k and keys[j + n_rev + n_fwd] // k == 2 * run + 1:
                 n_fwd += 1
             for q in range(min(n_rev, n_fwd)):
                 r = use[lo + keys[j + q] % k]
@@ -497,10 +534,20 @@ def _find(parent, x):
 
 @jit
 def _components(lu, lv, orient_t, gwa_t, deg):
-    """(C,) int64: per corner of a non-degenerate, non-GWA triangle, the smallest corner of its
-    component under links of equal orientation; -1 elsewhere (the reference's base groups)."""
+    """(C,) of lu's dtype: per corner of a non-degenerate, non-GWA triangle, the smallest corner
+    of its component under links of equal orientation; -1 elsewhere (the reference's base
+    groups).
+
+    The union-find forest becomes the result in place: every union hangs the larger root
+    under the smaller and path halving only shortens paths, so parent[x] <= x throughout, and
+    in ascending x each parent is already resolved to its root when x reads it. Corners of
+    degenerate and GWA triangles are never linked (singletons no corner points to), so marking
+    them -1 on the way disturbs no other corner's root.
+    """
     c = 3 * orient_t.size
-    parent = np.arange(c)
+    parent = np.empty(c, lu.dtype)
+    for x in range(c):
+        parent[x] = x
     for i in range(lu.size):
         ta, tb = lu[i] // 3, lv[i] // 3
         if gwa_t[ta] or gwa_t[tb] or orient_t[ta] != orient_t[tb]:
@@ -510,11 +557,10 @@ def _components(lu, lv, orient_t, gwa_t, deg):
             parent[b] = a
         elif b < a:
             parent[a] = b
-    root = np.empty(c, np.int64)
     for x in range(c):
         t = x // 3
-        root[x] = -1 if deg[t] or gwa_t[t] else _find(parent, x)
-    return root
+        parent[x] = -1 if deg[t] or gwa_t[t] else parent[parent[x]]
+    return parent
 
 
 def _replay_gwa_groups(comp: np.ndarray, n_comp: int, comp_orient: np.ndarray,
@@ -533,8 +579,8 @@ def _replay_gwa_groups(comp: np.ndarray, n_comp: int, comp_orient: np.ndarray,
     replayed). Only nodes on links that touch a GWA corner are visited.
     """
     c_total = gwa_corner.size
-    comp_group = np.arange(n_comp, dtype=np.int64)
-    gwa_group = np.full(c_total, -1, dtype=np.int64)
+    comp_group = np.arange(n_comp, dtype=comp.dtype)
+    gwa_group = np.full(c_total, -1, dtype=comp.dtype)
     gwa_u = gwa_corner[u]
     gwa_v = gwa_corner[v]
     keep = gwa_u | gwa_v
@@ -614,20 +660,25 @@ def _project(v0, v1, v2, n0, n1, n2, out, row):
 
 
 @jit
-def _corner_terms(os_n, ot_n, p, n):
-    """Step 6's per-corner inputs: the corner's triangle vOs and vOt projected onto the corner
-    normal and normalized, (C, 3) each, and the cosine of the corner angle between its two
-    edges projected the same way (C,), clipped to [-1, 1] (NaN stays NaN)."""
+def _project_members(members, lo, hi, frame, n, out):
+    """out[j - lo] = the frame (vOs or vOt) of member j's triangle projected onto its corner
+    normal and normalized, for the members of one group: step 6's per-corner fields, made
+    one group at a time (never (C, 3) arrays) and the same bits as made all at once."""
+    for j in range(lo, hi):
+        m = members[j]
+        t = m // 3
+        _project(frame[t, 0], frame[t, 1], frame[t, 2], n[m, 0], n[m, 1], n[m, 2], out, j - lo)
+
+
+@jit
+def _corner_cos(p, n):
+    """Step 6's corner angles, as cosines (C,) float32: the corner's two edges projected onto
+    its normal and normalized, dotted, clipped to [-1, 1] (NaN stays NaN)."""
     c = p.shape[0]
-    proj_os = np.empty((c, 3), np.float32)
-    proj_ot = np.empty((c, 3), np.float32)
     cos = np.empty(c, np.float32)
     edges = np.empty((2, 3), np.float32)
     for i in range(c):
-        t = i // 3
         n0, n1, n2 = n[i, 0], n[i, 1], n[i, 2]
-        _project(os_n[t, 0], os_n[t, 1], os_n[t, 2], n0, n1, n2, proj_os, i)
-        _project(ot_n[t, 0], ot_n[t, 1], ot_n[t, 2], n0, n1, n2, proj_ot, i)
         prev = i - 1 if i % 3 > 0 else i + 2
         nxt = i + 1 if i % 3 < 2 else i - 2
         _project(p[prev, 0] - p[i, 0], p[prev, 1] - p[i, 1], p[prev, 2] - p[i, 2],
@@ -636,7 +687,7 @@ def _corner_terms(os_n, ot_n, p, n):
                  n0, n1, n2, edges, 1)
         x = edges[0, 0] * edges[1, 0] + edges[0, 1] * edges[1, 1] + edges[0, 2] * edges[1, 2]
         cos[i] = _F1 if x > _F1 else (-_F1 if x < -_F1 else x)
-    return proj_os, proj_ot, cos
+    return cos
 
 
 @jit
@@ -713,9 +764,9 @@ def _normalize_sum(s0, s1, s2, tangent, row):
 
 
 @jit
-def _antipodal_free(field, members, lo, hi, ok):
-    """True when no two members flagged `ok` can have a float32 cosine <= thr, for
-    thr <= _ANTIPODAL_THR (the default 180 degree threshold has thr = -1).
+def _antipodal_free(field, ok, size):
+    """True when no two of one group's fields field[:size] flagged ok[:size] can have a float32
+    cosine <= thr, for thr <= _ANTIPODAL_THR (the default 180 degree threshold has thr = -1).
 
     Why it is sound: such a pair needs |a|, |b| >= 0.998 (every member is checked to have
     |a|^2 <= 1.002) and |a + b| <= 0.078. Then for the components of a at or above 0.5 in
@@ -727,8 +778,7 @@ def _antipodal_free(field, members, lo, hi, ok):
     """
     lo0 = lo1 = lo2 = np.float32(np.inf)
     hi0 = hi1 = hi2 = np.float32(-np.inf)
-    for j in range(lo, hi):
-        m = members[j]
+    for m in range(size):
         if not ok[m]:
             continue
         a0, a1, a2 = field[m, 0], field[m, 1], field[m, 2]
@@ -742,54 +792,60 @@ def _antipodal_free(field, members, lo, hi, ok):
 
 @jit
 def _group_members(group):
-    """Assigned corners grouped: (start (G + 1,), members) with members ascending per group."""
+    """Assigned corners grouped: (start (G + 1,), members) with members ascending per group.
+
+    A counting sort whose counts sit two slots up, so that start[g + 1] serves as group g's
+    fill cursor and ends as its end: no second array of cursors.
+    """
     c = group.size
     n_slots = 0
     for i in range(c):
         n_slots = max(n_slots, group[i] + 1)
-    start = np.zeros(n_slots + 1, np.int64)
+    start = np.zeros(n_slots + 2, group.dtype)
     for i in range(c):
         if group[i] >= 0:
-            start[group[i] + 1] += 1
+            start[group[i] + 2] += 1
     for g in range(n_slots):
-        start[g + 1] += start[g]
-    fill = start[:-1].copy()
-    members = np.empty(start[n_slots], np.int64)
+        start[g + 2] += start[g + 1]
+    members = np.empty(start[n_slots + 1], group.dtype)
     for i in range(c):
         g = group[i]
         if g >= 0:
-            members[fill[g]] = i
-            fill[g] += 1
-    return start, members
+            members[start[g + 1]] = i
+            start[g + 1] += 1
+    return start[:n_slots + 1], members
 
 
 @jit
-def _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent, valid):
+def _exclusions(members, lo, proj_os, proj_ot, angle, ok, size, thr, sums, tangent, valid):
     """Corners of one group with a member outside their angular sub-group: each gets the
     group's sum (sums[0]) minus the excluded members' terms, added in corner order. Pairs of
     distinct `ok` (non-GWA) members are tested with the reference's float32 dots; the test is
-    symmetric, so the decision is the reference's bit for bit. Returns how many corners."""
+    symmetric, so the decision is the reference's bit for bit. Returns how many corners.
+
+    proj_os, proj_ot, ok: the group's members' fields and flags, by position in the group
+    (members[lo + j] is member j); angle, tangent and valid: per corner."""
     split = 0
-    for jf in range(lo, hi):
-        f = members[jf]
-        if not ok[f]:
+    for jf in range(size):
+        if not ok[jf]:
             continue
         sub0, sub1, sub2 = 0.0, 0.0, 0.0
         hit = False
-        for jt in range(lo, hi):
-            t = members[jt]
-            if t == f or not ok[t]:
+        for jt in range(size):
+            if jt == jf or not ok[jt]:
                 continue
-            cs = (proj_os[f, 0] * proj_os[t, 0] + proj_os[f, 1] * proj_os[t, 1]
-                  + proj_os[f, 2] * proj_os[t, 2])
-            ct = (proj_ot[f, 0] * proj_ot[t, 0] + proj_ot[f, 1] * proj_ot[t, 1]
-                  + proj_ot[f, 2] * proj_ot[t, 2])
+            cs = (proj_os[jf, 0] * proj_os[jt, 0] + proj_os[jf, 1] * proj_os[jt, 1]
+                  + proj_os[jf, 2] * proj_os[jt, 2])
+            ct = (proj_ot[jf, 0] * proj_ot[jt, 0] + proj_ot[jf, 1] * proj_ot[jt, 1]
+                  + proj_ot[jf, 2] * proj_ot[jt, 2])
             if not (cs > thr and ct > thr):
                 hit = True
-                sub0 += np.float64(proj_os[t, 0]) * w[t]
-                sub1 += np.float64(proj_os[t, 1]) * w[t]
-                sub2 += np.float64(proj_os[t, 2]) * w[t]
+                w = np.float64(angle[members[lo + jt]])  # jt is ok: its weight is its angle
+                sub0 += np.float64(proj_os[jt, 0]) * w
+                sub1 += np.float64(proj_os[jt, 1]) * w
+                sub2 += np.float64(proj_os[jt, 2]) * w
         if hit:
+            f = members[lo + jf]
             valid[f] = _normalize_sum(sums[0, 0] - sub0, sums[1, 0] - sub1, sums[2, 0] - sub2,
                                       tangent, f)
             if not valid[f]:
@@ -799,30 +855,30 @@ def _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent, va
 
 
 @jit
-def _accumulate(group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, bounded):
+def _accumulate(group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, bounded):
     """Step 6 per group: (tangent (C, 3), valid, orient, groups, corners split).
 
-    A member's term is its projected vOs times its angle (zero for GWA corners), in float64.
-    The group's sum (numpy reduceat order: the first term plus the pairwise sum of the rest,
-    then + 0.0 so an all -0 sum is +0) serves every corner with no exclusion; `_exclusions`
-    handles the rest, skipped where `bounded` (thr <= _ANTIPODAL_THR) and `_antipodal_free`
-    holds for both fields. Unassigned and zero-sum corners get (1, 0, 0), orient False.
+    A member's term is its triangle's vOs projected onto its normal and normalized
+    (`_project_members`, into scratch of the largest group's size) times its angle (zero for
+    GWA corners), in float64. The group's sum (numpy reduceat order: the first term plus the
+    pairwise sum of the rest, then + 0.0 so an all -0 sum is +0) serves every corner with no
+    exclusion; `_exclusions` handles the rest, skipped where `bounded` (thr <= _ANTIPODAL_THR)
+    and `_antipodal_free` holds for both fields. Unassigned and zero-sum corners get
+    (1, 0, 0), orient False.
     """
     c = group.size
     tangent = np.zeros((c, 3), np.float32)
     tangent[:, 0] = _F1
     valid = np.zeros(c, np.bool_)
     orient = np.zeros(c, np.bool_)
-    ok = np.empty(c, np.bool_)
-    w = np.empty(c, np.float64)
-    for i in range(c):
-        ok[i] = not gwa_t[i // 3]
-        w[i] = np.float64(angle[i]) if ok[i] else 0.0
     start, members = _group_members(group)
     largest = 0
     for g in range(start.size - 1):
         largest = max(largest, start[g + 1] - start[g])
-    terms = np.empty((3, largest), np.float64)  # one group's terms
+    proj_os = np.empty((largest, 3), np.float32)  # one group's fields, flags and terms
+    proj_ot = np.empty((largest, 3), np.float32)
+    ok = np.empty(largest, np.bool_)
+    terms = np.empty((3, largest), np.float64)
     sums = np.empty((3, 1), np.float64)
     n_groups = 0
     split = 0
@@ -831,14 +887,18 @@ def _accumulate(group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, bounde
         if hi == lo:
             continue
         n_groups += 1
+        size = hi - lo
+        _project_members(members, lo, hi, os_n, nrm, proj_os)
         n_ok = 0
-        for j in range(lo, hi):
-            m = members[j]
-            n_ok += ok[m]
+        for j in range(size):
+            m = members[lo + j]
+            ok[j] = not gwa_t[m // 3]
+            n_ok += ok[j]
+            w = np.float64(angle[m]) if ok[j] else 0.0
             for k in range(3):
-                terms[k, j - lo] = np.float64(proj_os[m, k]) * w[m]
+                terms[k, j] = np.float64(proj_os[j, k]) * w
         for k in range(3):
-            sums[k, 0] = terms[k, 0] + _pairwise(terms[k], 1, hi - lo - 1) + 0.0
+            sums[k, 0] = terms[k, 0] + _pairwise(terms[k], 1, size - 1) + 0.0
         row = members[lo]
         nz = _normalize_sum(sums[0, 0], sums[1, 0], sums[2, 0], tangent, row)
         for j in range(lo, hi):
@@ -847,10 +907,12 @@ def _accumulate(group, group_orient, proj_os, proj_ot, angle, gwa_t, thr, bounde
             if nz:
                 tangent[m, 0], tangent[m, 1], tangent[m, 2] = (
                     tangent[row, 0], tangent[row, 1], tangent[row, 2])
-        if n_ok < 2 or (bounded and _antipodal_free(proj_os, members, lo, hi, ok)
-                        and _antipodal_free(proj_ot, members, lo, hi, ok)):
+        if n_ok < 2:
             continue
-        split += _exclusions(members, lo, hi, proj_os, proj_ot, w, ok, thr, sums, tangent,
+        _project_members(members, lo, hi, ot_n, nrm, proj_ot)
+        if bounded and _antipodal_free(proj_os, ok, size) and _antipodal_free(proj_ot, ok, size):
+            continue
+        split += _exclusions(members, lo, proj_os, proj_ot, angle, ok, size, thr, sums, tangent,
                              valid)
     for i in range(c):
         if not valid[i]:
@@ -868,7 +930,7 @@ def _copy_degenerate(ids, deg, tangent, orient, valid):
     n_v = 0
     for i in range(ids.size):
         n_v = max(n_v, ids[i] + 1)
-    first_good = np.full(n_v, -1, np.int64)
+    first_good = np.full(n_v, -1, ids.dtype)
     for i in range(ids.size):
         if not deg[i // 3] and first_good[ids[i]] < 0:
             first_good[ids[i]] = i

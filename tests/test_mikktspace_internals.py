@@ -28,31 +28,53 @@ from tests.support.paths import REPO_ROOT
 
 
 def _groups(rng: np.random.Generator, n_groups: int, max_size: int):
-    """(group (C,), proj_os (C, 3), proj_ot, gwa_t (T,)): random unit vectors in groups whose
-    members are scattered over the corners, with the hard cases mixed in."""
+    """(group (C,), os_t (T, 3), ot_t (T, 3), normals (C, 3), gwa_t (T,)): one member corner per
+    triangle (corner 3t; the other two unassigned), groups scattered over the triangles, each
+    group's corners sharing one normal, random triangle derivatives with the hard cases mixed
+    in (they stay hard once projected onto a shared normal: an exact negation stays exact)."""
     gsize = rng.integers(1, max_size + 1, n_groups)
-    c = -(-int(gsize.sum()) // 3) * 3
-    group = np.full(c, -1, dtype=np.int64)
-    group[rng.permutation(c)[:gsize.sum()]] = np.repeat(np.arange(n_groups), gsize)
-    v = rng.normal(size=(c, 3)).astype(np.float32)
+    t_count = int(gsize.sum())
+    tri_group = np.repeat(np.arange(n_groups), gsize)[rng.permutation(t_count)]
+    group = np.full(3 * t_count, -1, dtype=np.int64)
+    group[0::3] = tri_group
+    axis_n = rng.normal(size=(n_groups, 3))
+    normals = rng.normal(size=(3 * t_count, 3))
+    normals[0::3] = axis_n[tri_group]
+    normals = (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+    v = rng.normal(size=(t_count, 3)).astype(np.float32)
     tight = rng.random(n_groups) < 0.7  # most groups are tight cones, as on smooth meshes
     axis = rng.normal(size=(n_groups, 3))
-    sel = (group >= 0) & tight[group]
-    v[sel] = (axis[group[sel]] + 0.05 * v[sel]).astype(np.float32)
+    sel = tight[tri_group]
+    v[sel] = (axis[tri_group[sel]] + 0.05 * v[sel]).astype(np.float32)
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     first = np.full(n_groups, -1)
-    first[group[group >= 0][::-1]] = np.flatnonzero(group >= 0)[::-1]
-    kind = rng.random(c)
-    g = np.maximum(group, 0)
-    flip = (kind < 0.05) & (group >= 0)  # the exact negation of the group's first member
-    v[flip] = -v[first[g[flip]]]
-    near = (kind >= 0.05) & (kind < 0.08) & (group >= 0)  # antiparallel to a few ulps
-    v[near] = np.nextafter(-v[first[g[near]]], np.float32(0.0))
+    first[tri_group[::-1]] = np.arange(t_count)[::-1]
+    kind = rng.random(t_count)
+    flip = kind < 0.05  # the exact negation of the group's first member
+    v[flip] = -v[first[tri_group[flip]]]
+    near = (kind >= 0.05) & (kind < 0.08)  # antiparallel to a few ulps
+    v[near] = np.nextafter(-v[first[tri_group[near]]], np.float32(0.0))
     v[(kind >= 0.08) & (kind < 0.1)] = 0.0
     v[(kind >= 0.1) & (kind < 0.11)] = np.nan
     v[(kind >= 0.11) & (kind < 0.12)] = np.float32(1e-20)  # squares underflow
-    gwa_t = rng.random(c // 3) < 0.05
-    return group, np.ascontiguousarray(v), np.ascontiguousarray(v[:, [1, 2, 0]]), gwa_t
+    gwa_t = rng.random(t_count) < 0.05
+    return group, np.ascontiguousarray(v), np.ascontiguousarray(v[:, [1, 2, 0]]), normals, gwa_t
+
+
+@jit
+def _project_corners(frame, normals, out):
+    for i in range(normals.shape[0]):
+        t = i // 3
+        mk._project(frame[t, 0], frame[t, 1], frame[t, 2], normals[i, 0], normals[i, 1],
+                    normals[i, 2], out, i)
+
+
+def _fields(frame: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(C, 3) per corner: its triangle's frame projected onto its normal, by the kernels' own
+    projection (so the brute force below sees the very floats the kernel decides on)."""
+    out = np.empty((normals.shape[0], 3), np.float32)
+    _project_corners(frame, normals, out)
+    return out
 
 
 def _brute_force_frames(group, proj_os, proj_ot, angle, gwa_t, thr):
@@ -89,13 +111,14 @@ def _brute_force_frames(group, proj_os, proj_ot, angle, gwa_t, thr):
 @pytest.mark.parametrize("angle_deg", [180.0, 179.9, 120.0, 90.0, 30.0, 0.0])
 def test_sub_group_frames_equal_the_brute_force_statement(angle_deg):
     rng = np.random.default_rng(int(angle_deg * 10))
-    group, os_, ot_, gwa_t = _groups(rng, 300, 30)
+    group, os_t, ot_t, normals, gwa_t = _groups(rng, 300, 30)
     angle = rng.uniform(0.1, 3.0, group.size).astype(np.float32)
     thr = mk._thres_cos(angle_deg)
     tangent, valid, _, n_groups, split = mk._accumulate(
-        group, np.zeros(group.size, bool), os_, ot_, angle, gwa_t, thr,
+        group, np.zeros(group.size, bool), os_t, ot_t, normals, angle, gwa_t, thr,
         thr <= mk._ANTIPODAL_THR)
-    want, want_split, conditioned = _brute_force_frames(group, os_, ot_, angle, gwa_t, thr)
+    want, want_split, conditioned = _brute_force_frames(
+        group, _fields(os_t, normals), _fields(ot_t, normals), angle, gwa_t, thr)
     assert n_groups == 300
     assert split == int(want_split.sum())
     fin = np.isfinite(want).all(1) & valid & conditioned
@@ -106,7 +129,8 @@ def test_sub_group_frames_equal_the_brute_force_statement(angle_deg):
 
 def test_antipodal_bound_never_passes_a_group_with_a_failing_pair():
     rng = np.random.default_rng(7)
-    group, v, _, _ = _groups(rng, 3000, 12)
+    group, os_t, _, normals, _ = _groups(rng, 3000, 12)
+    v = _fields(os_t, normals)
     ok = rng.random(group.size) > 0.05
     thr = mk._thres_cos(180.0)
     start, members = mk._group_members(group)
@@ -116,7 +140,8 @@ def test_antipodal_bound_never_passes_a_group_with_a_failing_pair():
         m = members[lo:hi][ok[members[lo:hi]]]
         d = v[m, 0][:, None] * v[m, 0] + v[m, 1][:, None] * v[m, 1] + v[m, 2][:, None] * v[m, 2]
         fails = bool((~(d > thr) & ~np.eye(m.size, dtype=bool)).any())
-        is_safe = mk._antipodal_free(v, members, lo, hi, ok)
+        is_safe = mk._antipodal_free(np.ascontiguousarray(v[members[lo:hi]]),
+                                     ok[members[lo:hi]], hi - lo)
         assert not (fails and is_safe), f"group {g} passed with an antiparallel pair"
         failing += fails
         safe += is_safe
