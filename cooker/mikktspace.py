@@ -867,8 +867,7 @@ def _accumulate(group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, bounded
     (1, 0, 0), orient False.
     """
     c = group.size
-    tangent = np.zeros((c, 3), np.float32)
-    tangent[:, 0] = _F1
+    tangent = np.empty((c, 3), np.float32)  # valid rows written per group, the rest below
     valid = np.zeros(c, np.bool_)
     orient = np.zeros(c, np.bool_)
     start, members = _group_members(group)
