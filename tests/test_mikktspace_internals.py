@@ -313,3 +313,14 @@ def test_jit_without_a_cache_location_still_compiles():
 def test_cli_start_up_does_not_load_numba():
     code = "import sys, cooker.cli; sys.exit('numba' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], cwd=Path(REPO_ROOT)).returncode == 0
+
+
+def test_a_kernel_first_use_does_not_import_scipy():
+    # numba's BLAS probe would import scipy.linalg (0.2 s a cook) on the first kernel load.
+    code = ("import sys, numpy as np; from cooker.tangents import corner_tangents; "
+            "p = np.float32([[0, 0, 0], [1, 0, 0], [0, 1, 0]]); "
+            "corner_tangents(p, np.float32([[0, 0, 1]] * 3), p[:, :2]); "
+            "loaded = 'scipy.linalg' in sys.modules; "
+            "import scipy.linalg; "  # and a later import of it still works
+            "sys.exit(2 if loaded else int(not hasattr(scipy.linalg, 'solve')))")
+    assert subprocess.run([sys.executable, "-c", code], cwd=Path(REPO_ROOT)).returncode == 0
