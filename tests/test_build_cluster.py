@@ -233,7 +233,8 @@ def test_a_worker_killed_mid_build_has_its_task_rerun_and_no_partial_output(
         killer.join()
     assert len(killed) == 1  # the worker died while it cooked the slow asset
     assert killed[0] not in client.run(os.getpid).values()  # and the nanny replaced it
-    assert [(r.status, r.code) for r in results] == [("ok", None)] * 5
+    assert [(r.status, r.code) for r in results] == [("ok", None)] * 5, \
+        [r.message for r in results]
     assert executor.rerun_alone == []  # the scheduler's own retry ran it again
     assert tree_bytes(tmp_path / "dask") == tree_bytes(tmp_path / "local")
     assert [r.output_bytes for r in results] == [r.output_bytes for r in expected]
