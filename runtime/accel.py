@@ -387,7 +387,10 @@ def _run_phases(device: Device, tables: Tables, options: BuildOptions, owned: Ow
     t = time.perf_counter()
     prelude = None
     if table_copy:
-        times["instances_copy_s"] = device.finish(owned.submissions)
+        # submitted before the BLAS builds: what is left of it to wait for, not its length
+        t_wait = time.perf_counter()
+        device.finish(owned.submissions)
+        times["instances_copy_s"] = time.perf_counter() - t_wait
         max_sbt, prelude = patch_on_device(device, instances, blas_address, buffers)
     else:
         max_sbt, times["instances_copy_s"] = write_tlas_instances(device, tables, instances,
