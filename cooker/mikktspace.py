@@ -19,7 +19,10 @@ union-find over arrays instead of linked lists.
 
 Input/output (arrays in, arrays out, no hidden state):
     positions, normals (C, 3) float32 and uvs (C, 2) float32 for C = 3 * T *unwelded* corners,
-    triangle t = rows 3t, 3t+1, 3t+2, in source order. `generate` returns a `MikkResult` whose
+    triangle t = rows 3t, 3t+1, 3t+2, in source order; or those attributes per source vertex
+    with (C,) indices naming each corner's rows (the result is the same as for the gathered
+    rows: every kernel reads a corner's values through its index, none is copied per corner).
+    `generate` returns a `MikkResult` whose
     ``tangent`` (C, 3) float32 is the reference's ``vOs`` per corner and ``orient`` its
     ``bOrient`` (the raw MikkTSpace sign is ``+1 if orient else -1``; glTF's is the negation).
 
@@ -66,12 +69,13 @@ its fallback). No Python loop runs per triangle or corner; the only Python loop 
 GWA triangles) runs per group adjacent to a GWA triangle.
 
 Memory: the working set is what bounds a cook's peak, so it is kept to about 40 bytes a corner
-beyond the input's 32 (it was 122). Corner and vertex indices are int32 below 2^30 corners
-(int64 beyond, `_index_dtype`); edge keys are sorted one vertex's bucket at a time; the
-union-find forest becomes the group array in place; step 6's projected derivatives are made
-one group at a time into scratch of the largest group's size, never as (C, 3) arrays; the
-corner angles overwrite their cosines; and each step's inputs are released as soon as no
-later step reads them.
+(it was 122), beyond the input's 32 a corner where the caller gathers it, or 8 (the index)
+where the caller passes source vertices and corner indices. Corner and vertex indices are
+int32 below 2^30 corners (int64 beyond, `_index_dtype`); edge keys are sorted one vertex's
+bucket at a time; the union-find forest becomes the group array in place; step 6's projected
+derivatives are made one group at a time into scratch of the largest group's size, never as
+(C, 3) arrays; the corner angles overwrite their cosines; and each step's inputs are released
+as soon as no later step reads them.
 
 Known deviation: the reference's edge sort leaves its last run of equal minimum vertex index
 unsorted by the second index (a loop-bound quirk), which can in rare meshes miss a neighbour
@@ -126,22 +130,36 @@ def _thres_cos(angular_threshold_deg: float) -> np.float32:
 
 
 def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
-             angular_threshold_deg: float = DEFAULT_ANGULAR_THRESHOLD_DEG) -> MikkResult:
-    """Reference MikkTSpace frames for unwelded triangle corners (see the module docstring)."""
+             angular_threshold_deg: float = DEFAULT_ANGULAR_THRESHOLD_DEG,
+             corners: np.ndarray | None = None,
+             normal_corners: np.ndarray | None = None) -> MikkResult:
+    """Reference MikkTSpace frames for unwelded triangle corners (see the module docstring).
+
+    Corner i reads positions[corners[i]], uvs[corners[i]] and normals[normal_corners[i]]
+    (`normal_corners` defaults to `corners`; `corners` to the rows themselves, one per
+    corner). Why indices: the caller's corners are a triangle list into shared source
+    vertices, and gathering its attributes per corner first cost 32 bytes a corner (96 MB for
+    a 1M-triangle mesh), more than this module's own working set at its peak.
+    """
     p = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
     nrm = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
     uv = np.ascontiguousarray(uvs, dtype=np.float32).reshape(-1, 2)
-    c = p.shape[0]
-    if c % 3 or nrm.shape[0] != c or uv.shape[0] != c:
-        raise ValueError("positions, normals, uvs must have the same 3*T rows")
+    v = p.shape[0]
+    if uv.shape[0] != v or (normal_corners is None and nrm.shape[0] != v):
+        raise ValueError("positions, uvs (and normals, unless normal_corners index them) must "
+                         "have the same rows")
+    pi = _corner_index(corners, v, v)
+    ni = pi if normal_corners is None else _corner_index(normal_corners, v, nrm.shape[0])
+    if pi.shape[0] % 3 or ni.shape[0] != pi.shape[0]:
+        raise ValueError("corners must be 3*T rows, and normal_corners as many")
     thr = _thres_cos(angular_threshold_deg)
 
     # Each step's inputs are dropped as soon as no later step reads them (`del`): the peak is
     # the largest set of per-corner arrays alive at once, not their sum.
-    ids = _weld(p, nrm, uv)  # step 1
-    deg = _degenerate(p)  # step 2
+    ids = _weld(p, nrm, uv, pi, ni)  # step 1
+    deg = _degenerate(p, pi)  # step 2
     n_deg = int(deg.sum())
-    os_n, ot_n, orient_t, gwa_t = _triangle_frames(p, uv, deg)  # step 3
+    os_n, ot_n, orient_t, gwa_t = _triangle_frames(p, uv, pi, deg)  # step 3
     lu, lv = _pair_edges(ids, deg)  # step 4: links between corners of one welded vertex
     if not n_deg:
         del ids  # only the degenerate copy (below) reads the weld again
@@ -149,10 +167,10 @@ def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
     group, group_orient, ordered = _groups(root, orient_t, gwa_t, deg, lu, lv)
     del root, lu, lv
     # Step 6: per-corner angle weights, then sub-group sums of the projected derivatives.
-    angle = _corner_cos(p, nrm)
+    angle = _corner_cos(p, nrm, pi, ni)
     _arccos_in_place(angle)
     tangent, valid, orient, n_groups, split = _accumulate(
-        group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, thr <= _ANTIPODAL_THR)
+        group, group_orient, os_n, ot_n, nrm, ni, angle, gwa_t, thr, thr <= _ANTIPODAL_THR)
     del group, group_orient, os_n, ot_n, angle
     if n_deg:
         _copy_degenerate(ids, deg, tangent, orient, valid)
@@ -160,6 +178,17 @@ def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
                       degenerate_triangles=n_deg,
                       group_with_any_triangles=int(gwa_t.sum()), groups=int(n_groups),
                       ordered_groups=int(ordered), split_corners=int(split))
+
+
+def _corner_index(index: np.ndarray | None, rows: int, limit: int) -> np.ndarray:
+    """(C,) int64 row per corner: `index` checked to lie in [0, limit) (the kernels read
+    through it unchecked), or 0 .. rows - 1 where None."""
+    if index is None:
+        return np.arange(rows, dtype=np.int64)
+    out = np.ascontiguousarray(index, dtype=np.int64).reshape(-1)
+    if out.size and (int(out.min()) < 0 or int(out.max()) >= limit):
+        raise ValueError("a corner index is out of range")
+    return out
 
 
 def _index_dtype(c: int) -> type[np.signedinteger]:
@@ -214,15 +243,15 @@ def _groups(root: np.ndarray, orient_t: np.ndarray, gwa_t: np.ndarray, deg: np.n
 
 
 @jit
-def _key(pb, nb, ub, i, k):
-    """Word k of corner i's weld key: the bits of its k-th float (position, normal, uv), with
-    -0.0 folded into +0.0."""
+def _key(pb, nb, ub, rp, rn, k):
+    """Word k of a corner's weld key: the bits of its k-th float (position and uv of row rp,
+    normal of row rn), with -0.0 folded into +0.0."""
     if k < 3:
-        b = pb[i, k]
+        b = pb[rp, k]
     elif k < 6:
-        b = nb[i, k - 3]
+        b = nb[rn, k - 3]
     else:
-        b = ub[i, k - 6]
+        b = ub[rp, k - 6]
     return np.uint32(0) if b == _SIGN_BIT else b
 
 
@@ -233,12 +262,12 @@ def _mix(h, b):
 
 
 @jit
-def _hash_key(pb, nb, ub, i):
-    """(hash, has NaN) of corner i's weld key."""
+def _hash_key(pb, nb, ub, rp, rn):
+    """(hash, has NaN) of a corner's weld key (rows rp, rn as in `_key`)."""
     h = _HASH_SEED
     nan = False
     for k in range(8):
-        b = _key(pb, nb, ub, i, k)
+        b = _key(pb, nb, ub, rp, rn, k)
         nan |= (b & _ABS_MASK) > _INF_BITS
         h = _mix(h, b)
     return h, nan
@@ -254,10 +283,10 @@ def _hash_words(words):
 
 
 @jit
-def _same_key(vkey, u, pb, nb, ub, i):
-    """Vertex u's stored key equals corner i's."""
+def _same_key(vkey, u, pb, nb, ub, rp, rn):
+    """Vertex u's stored key equals a corner's (rows rp, rn as in `_key`)."""
     for k in range(8):
-        if vkey[u, k] != _key(pb, nb, ub, i, k):
+        if vkey[u, k] != _key(pb, nb, ub, rp, rn, k):
             return False
     return True
 
@@ -268,36 +297,37 @@ def _probe(table, log2, h):
     return np.int64(h >> np.uint64(64 - log2))
 
 
-def _weld(p: np.ndarray, n: np.ndarray, uv: np.ndarray) -> np.ndarray:
+def _weld(p: np.ndarray, n: np.ndarray, uv: np.ndarray, pi: np.ndarray, ni: np.ndarray
+          ) -> np.ndarray:
     """(C,) vertex id per corner (`_index_dtype`): equal iff position, normal and uv compare
-    equal.
+    equal (corner i's are p[pi[i]], n[ni[i]], uv[pi[i]]).
 
     The reference's float compare, on bits: -0.0 is folded into +0.0 (so the two are one
     value), and a corner with any NaN is never equal to another (it gets an id of its own,
     past the others). Ids count from 0 in order of first appearance.
     """
-    ids = np.empty(p.shape[0], _index_dtype(p.shape[0]))
-    _weld_bits(p.view(np.uint32), n.view(np.uint32), uv.view(np.uint32), ids)
+    ids = np.empty(pi.shape[0], _index_dtype(pi.shape[0]))
+    _weld_bits(p.view(np.uint32), n.view(np.uint32), uv.view(np.uint32), pi, ni, ids)
     return ids
 
 
 @jit
-def _lookup(table, mask, s, h, pb, nb, ub, vkey, i):
-    """(vertex id of corner i's key or -1, the slot where the probe stopped), probing from
-    slot s of a table of `_weld_bits`' layout."""
+def _lookup(table, mask, s, h, pb, nb, ub, rp, rn, vkey):
+    """(vertex id of a corner's key (rows rp, rn as in `_key`) or -1, the slot where the probe
+    stopped), probing from slot s of a table of `_weld_bits`' layout."""
     high = np.uint64(0xFFFFFFFF00000000)
     while table[s] != 0:
         e = table[s]
         if (e & high) == (h & high):
             u = np.int64(e & ~high) - 1
-            if _same_key(vkey, u, pb, nb, ub, i):
+            if _same_key(vkey, u, pb, nb, ub, rp, rn):
                 return u, s
         s = (s + 1) & mask
     return -1, s
 
 
 @jit
-def _weld_bits(pb, nb, ub, ids):
+def _weld_bits(pb, nb, ub, pi, ni, ids):
     """`_weld` on the floats' bits, into ids: an open-addressing table (linear probing) whose
     slots hold a vertex's hash in the high 32 bits and its id + 1 in the low 32 (0: empty), so
     a probe reads one word; kept at most half full (doubled past that).
@@ -311,7 +341,7 @@ def _weld_bits(pb, nb, ub, ids):
     comparison): reading the key back from its first corner instead (three arrays) saved
     that memory but made the weld 1.2x slower, and the weld's working set is below step 6's.
     """
-    c = pb.shape[0]
+    c = pi.shape[0]
     vkey = np.empty((c, 8), np.uint32)  # per vertex id: its key (pages touched as filled)
     log2 = 10
     while (2 << log2) < c:
@@ -323,7 +353,8 @@ def _weld_bits(pb, nb, ub, ids):
     n_v = 0
     nan_rows = 0
     for i in range(c):
-        h, nan = _hash_key(pb, nb, ub, i)
+        rp, rn = pi[i], ni[i]
+        h, nan = _hash_key(pb, nb, ub, rp, rn)
         if nan:
             ids[i] = -1
             nan_rows += 1
@@ -332,14 +363,15 @@ def _weld_bits(pb, nb, ub, ids):
         e = recent[r]
         if e != 0 and (e & high) == (h & high):
             u = np.int64(e & ~high) - 1
-            if _same_key(vkey, u, pb, nb, ub, i):
+            if _same_key(vkey, u, pb, nb, ub, rp, rn):
                 ids[i] = u
                 continue
-        u, s = _lookup(table, table.size - 1, _probe(table, log2, h), h, pb, nb, ub, vkey, i)
+        u, s = _lookup(table, table.size - 1, _probe(table, log2, h), h, pb, nb, ub, rp, rn,
+                       vkey)
         if u < 0:
             u = n_v
             for k in range(8):
-                vkey[u, k] = _key(pb, nb, ub, i, k)
+                vkey[u, k] = _key(pb, nb, ub, rp, rn, k)
             table[s] = (h & high) | np.uint64(u + 1)
             n_v += 1
             if 2 * n_v > table.size:
@@ -373,12 +405,12 @@ def _rehash(vkey, n_v, log2):
 
 
 @jit
-def _degenerate(p):
+def _degenerate(p, pi):
     """(T,) bool: two corners of the triangle have equal positions (float compare)."""
-    t_count = p.shape[0] // 3
+    t_count = pi.shape[0] // 3
     deg = np.zeros(t_count, np.bool_)
     for t in range(t_count):
-        a, b, c = 3 * t, 3 * t + 1, 3 * t + 2
+        a, b, c = pi[3 * t], pi[3 * t + 1], pi[3 * t + 2]
         deg[t] = ((p[a, 0] == p[b, 0] and p[a, 1] == p[b, 1] and p[a, 2] == p[b, 2])
                   or (p[a, 0] == p[c, 0] and p[a, 1] == p[c, 1] and p[a, 2] == p[c, 2])
                   or (p[b, 0] == p[c, 0] and p[b, 1] == p[c, 1] and p[b, 2] == p[c, 2]))
@@ -386,10 +418,10 @@ def _degenerate(p):
 
 
 @jit
-def _triangle_frames(p, uv, deg):
+def _triangle_frames(p, uv, pi, deg):
     """Step 3: (vOs (T, 3), vOt (T, 3), orient (T,), gwa (T,)) in the reference's float32
     arithmetic and operation order; gwa is False on degenerate triangles."""
-    t_count = p.shape[0] // 3
+    t_count = pi.shape[0] // 3
     os_n = np.empty((t_count, 3), np.float32)
     ot_n = np.empty((t_count, 3), np.float32)
     orient = np.empty(t_count, np.bool_)
@@ -397,14 +429,14 @@ def _triangle_frames(p, uv, deg):
     v_os = np.empty(3, np.float32)
     v_ot = np.empty(3, np.float32)
     for t in range(t_count):
-        i = 3 * t
-        t21x = uv[i + 1, 0] - uv[i, 0]
-        t21y = uv[i + 1, 1] - uv[i, 1]
-        t31x = uv[i + 2, 0] - uv[i, 0]
-        t31y = uv[i + 2, 1] - uv[i, 1]
+        i0, i1, i2 = pi[3 * t], pi[3 * t + 1], pi[3 * t + 2]
+        t21x = uv[i1, 0] - uv[i0, 0]
+        t21y = uv[i1, 1] - uv[i0, 1]
+        t31x = uv[i2, 0] - uv[i0, 0]
+        t31y = uv[i2, 1] - uv[i0, 1]
         for k in range(3):
-            d1 = p[i + 1, k] - p[i, k]
-            d2 = p[i + 2, k] - p[i, k]
+            d1 = p[i1, k] - p[i0, k]
+            d2 = p[i2, k] - p[i0, k]
             v_os[k] = t31y * d1 - t21y * d2
             v_ot[k] = (-t31x) * d1 + t21x * d2
         area = t21x * t31y - t21y * t31x
@@ -660,30 +692,33 @@ def _project(v0, v1, v2, n0, n1, n2, out, row):
 
 
 @jit
-def _project_members(members, lo, hi, frame, n, out):
+def _project_members(members, lo, hi, frame, n, ni, out):
     """out[j - lo] = the frame (vOs or vOt) of member j's triangle projected onto its corner
     normal and normalized, for the members of one group: step 6's per-corner fields, made
     one group at a time (never (C, 3) arrays) and the same bits as made all at once."""
     for j in range(lo, hi):
         m = members[j]
         t = m // 3
-        _project(frame[t, 0], frame[t, 1], frame[t, 2], n[m, 0], n[m, 1], n[m, 2], out, j - lo)
+        r = ni[m]
+        _project(frame[t, 0], frame[t, 1], frame[t, 2], n[r, 0], n[r, 1], n[r, 2], out, j - lo)
 
 
 @jit
-def _corner_cos(p, n):
+def _corner_cos(p, n, pi, ni):
     """Step 6's corner angles, as cosines (C,) float32: the corner's two edges projected onto
     its normal and normalized, dotted, clipped to [-1, 1] (NaN stays NaN)."""
-    c = p.shape[0]
+    c = pi.shape[0]
     cos = np.empty(c, np.float32)
     edges = np.empty((2, 3), np.float32)
     for i in range(c):
-        n0, n1, n2 = n[i, 0], n[i, 1], n[i, 2]
-        prev = i - 1 if i % 3 > 0 else i + 2
-        nxt = i + 1 if i % 3 < 2 else i - 2
-        _project(p[prev, 0] - p[i, 0], p[prev, 1] - p[i, 1], p[prev, 2] - p[i, 2],
+        r = ni[i]
+        n0, n1, n2 = n[r, 0], n[r, 1], n[r, 2]
+        a = pi[i]
+        prev = pi[i - 1 if i % 3 > 0 else i + 2]
+        nxt = pi[i + 1 if i % 3 < 2 else i - 2]
+        _project(p[prev, 0] - p[a, 0], p[prev, 1] - p[a, 1], p[prev, 2] - p[a, 2],
                  n0, n1, n2, edges, 0)
-        _project(p[nxt, 0] - p[i, 0], p[nxt, 1] - p[i, 1], p[nxt, 2] - p[i, 2],
+        _project(p[nxt, 0] - p[a, 0], p[nxt, 1] - p[a, 1], p[nxt, 2] - p[a, 2],
                  n0, n1, n2, edges, 1)
         x = edges[0, 0] * edges[1, 0] + edges[0, 1] * edges[1, 1] + edges[0, 2] * edges[1, 2]
         cos[i] = _F1 if x > _F1 else (-_F1 if x < -_F1 else x)
@@ -855,7 +890,7 @@ def _exclusions(members, lo, proj_os, proj_ot, angle, ok, size, thr, sums, tange
 
 
 @jit
-def _accumulate(group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, bounded):
+def _accumulate(group, group_orient, os_n, ot_n, nrm, ni, angle, gwa_t, thr, bounded):
     """Step 6 per group: (tangent (C, 3), valid, orient, groups, corners split).
 
     A member's term is its triangle's vOs projected onto its normal and normalized
@@ -887,7 +922,7 @@ def _accumulate(group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, bounded
             continue
         n_groups += 1
         size = hi - lo
-        _project_members(members, lo, hi, os_n, nrm, proj_os)
+        _project_members(members, lo, hi, os_n, nrm, ni, proj_os)
         n_ok = 0
         for j in range(size):
             m = members[lo + j]
@@ -908,7 +943,7 @@ def _accumulate(group, group_orient, os_n, ot_n, nrm, angle, gwa_t, thr, bounded
                     tangent[row, 0], tangent[row, 1], tangent[row, 2])
         if n_ok < 2:
             continue
-        _project_members(members, lo, hi, ot_n, nrm, proj_ot)
+        _project_members(members, lo, hi, ot_n, nrm, ni, proj_ot)
         if bounded and _antipodal_free(proj_os, ok, size) and _antipodal_free(proj_ot, ok, size):
             continue
         split += _exclusions(members, lo, proj_os, proj_ot, angle, ok, size, thr, sums, tangent,

@@ -54,10 +54,16 @@ class TangentStats:
 
 
 def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
-                               method: str = "mikktspace") -> tuple[np.ndarray, TangentStats]:
+                               method: str = "mikktspace", corners: np.ndarray | None = None,
+                               normal_corners: np.ndarray | None = None
+                               ) -> tuple[np.ndarray, TangentStats]:
     """(C, 4) float32 tangents for unwelded triangle corners, plus what happened.
 
-    positions, normals (C, 3), uvs (C, 2), C = 3T, triangle t = rows 3t..3t+2 in source order.
+    positions, normals (C, 3), uvs (C, 2), C = 3T, triangle t = rows 3t..3t+2 in source order;
+    or, with `corners` (C,), positions and uvs per source vertex, corner i reading row
+    corners[i] (and normals row normal_corners[i], by default corners[i]): the same result
+    without a per-corner copy of the attributes (the exact method reads through the indices;
+    the fast one gathers them).
     Pass the normals as decoded from the source, before any renormalisation: MikkTSpace (and
     the baker, and the oracle) projects with the normal exactly as given; renormalising
     slightly off-unit authored or quantized normals first moved tangents by up to 0.26 deg
@@ -67,20 +73,26 @@ def corner_tangents_with_stats(positions: np.ndarray, normals: np.ndarray, uvs: 
     p = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
     n = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
     uv = np.ascontiguousarray(uvs, dtype=np.float32).reshape(-1, 2)
-    c = p.shape[0]
-    if c % 3 or n.shape[0] != c or uv.shape[0] != c:
-        raise ValueError(f"need 3*T corners with matching normals and uvs, got {c}, "
-                         f"{n.shape[0]}, {uv.shape[0]}")
+    if corners is None and normal_corners is None:
+        c = p.shape[0]
+        if c % 3 or n.shape[0] != c or uv.shape[0] != c:
+            raise ValueError(f"need 3*T corners with matching normals and uvs, got {c}, "
+                             f"{n.shape[0]}, {uv.shape[0]}")
     # Non-finite input is legal here (it falls back); keep numpy quiet about it.
     with np.errstate(all="ignore"):
-        return _corner_tangents(p, n, uv, method)
+        return _corner_tangents(p, n, uv, method, corners, normal_corners)
 
 
-def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
-                     method: str) -> tuple[np.ndarray, TangentStats]:
-    c = p.shape[0]
+def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray, method: str,
+                     corners: np.ndarray | None, normal_corners: np.ndarray | None
+                     ) -> tuple[np.ndarray, TangentStats]:
+    normal_rows = corners if normal_corners is None else normal_corners
+    if method == "fast" and normal_rows is not None:  # it reads rows per corner: gathered
+        if corners is not None:
+            p, uv = p[corners], uv[corners]
+        n, corners, normal_corners, normal_rows = n[normal_rows], None, None, None
     if method == "mikktspace":
-        r = mikktspace.generate(p, n, uv)
+        r = mikktspace.generate(p, n, uv, corners=corners, normal_corners=normal_corners)
         xyz, negative, ok = r.tangent, r.orient, r.valid  # glTF's w is the negated raw sign
         extra = dict(degenerate_triangles=r.degenerate_triangles,
                      zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
@@ -93,8 +105,11 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray,
     else:
         raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
 
+    c = xyz.shape[0]
+    ni = (np.arange(c, dtype=np.int64) if normal_rows is None
+          else np.ascontiguousarray(normal_rows, dtype=np.int64).reshape(-1))
     out = np.empty((c, 4), dtype=np.float32)
-    fallback = _finish(xyz, negative, ok, n, out)
+    fallback = _finish(xyz, negative, ok, n, ni, out)
     stats = TangentStats(method=method, corners=c, fallback_corners=int(fallback), **extra)
     return out, stats
 
@@ -106,7 +121,7 @@ def corner_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
 
 
 @jit
-def _finish(xyz, negative, ok, n, out):
+def _finish(xyz, negative, ok, n, ni, out):
     """Gram-Schmidt of xyz against the normalised normal in float64, the fallback where the
     result is unusable; writes out (C, 4) float32 (w = -1 where `negative`, else +1; +1 on the
     fallback) and returns how many corners fell back.
@@ -117,8 +132,9 @@ def _finish(xyz, negative, ok, n, out):
     division by zero, numpy gave inf or NaN that the fallback then replaced).
     """
     fallback = 0
-    for i in range(n.shape[0]):
-        n0, n1, n2 = np.float64(n[i, 0]), np.float64(n[i, 1]), np.float64(n[i, 2])
+    for i in range(xyz.shape[0]):
+        r = ni[i]  # corner i's normal row
+        n0, n1, n2 = np.float64(n[r, 0]), np.float64(n[r, 1]), np.float64(n[r, 2])
         nlen = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
         den = nlen if nlen > 0.0 else 1.0
         u0, u1, u2 = n0 / den, n1 / den, n2 / den

@@ -190,9 +190,12 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
         from .tangents import corner_tangents_with_stats
 
         assert tangent_uv is not None
+        # The source's vertices and the corner indices, never per-corner copies (32 bytes a
+        # corner); flat normals are per corner already.
         out_tangents, tstats = corner_tangents_with_stats(
-            src.positions[corners], src.normals[corners] if decoded is None else decoded,
-            tangent_uv[corners], method=options.tangent_method)
+            src.positions, src.normals if decoded is None else decoded, tangent_uv,
+            method=options.tangent_method, corners=corners,
+            normal_corners=None if decoded is None else np.arange(corners.size))
         stats.generated_tangent_primitives += 1
         stats.tangent_fallback_corners += int(tstats.fallback_corners)
         record.update(tangents=options.tangent_method, uv_set=uv_set,

@@ -115,7 +115,8 @@ def test_sub_group_frames_equal_the_brute_force_statement(angle_deg):
     angle = rng.uniform(0.1, 3.0, group.size).astype(np.float32)
     thr = mk._thres_cos(angle_deg)
     tangent, valid, _, n_groups, split = mk._accumulate(
-        group, np.zeros(group.size, bool), os_t, ot_t, normals, angle, gwa_t, thr,
+        group, np.zeros(group.size, bool), os_t, ot_t, normals,
+        np.arange(group.size, dtype=np.int64), angle, gwa_t, thr,
         thr <= mk._ANTIPODAL_THR)
     want, want_split, conditioned = _brute_force_frames(
         group, _fields(os_t, normals), _fields(ot_t, normals), angle, gwa_t, thr)
@@ -171,7 +172,8 @@ def test_weld_is_float_equality_of_all_eight_values():
     p = vals[rng.integers(0, 8, (c, 3))]
     n = vals[rng.integers(0, 8, (c, 3))]
     uv = vals[rng.integers(0, 3, (c, 2))]
-    ids = mk._weld(p, n, uv)
+    rows = np.arange(c, dtype=np.int64)
+    ids = mk._weld(p, n, uv, rows, rows)
     key = np.concatenate([p, n, uv], 1) + np.float32(0.0)  # -0 == +0 as floats
     nan = np.isnan(key).any(1)
     _, want = np.unique(key[~nan], axis=0, return_inverse=True)
@@ -229,7 +231,8 @@ def test_zero_degree_threshold_leaves_each_corner_its_own_triangle_frame():
     r0 = mk.generate(p, n, uv, angular_threshold_deg=0.0)
     r180 = mk.generate(p, n, uv)
     assert r0.valid.all() and r180.valid.all()
-    os_n = mk._triangle_frames(p, uv, np.zeros(6, bool))[0].astype(np.float64)
+    os_n = mk._triangle_frames(p, uv, np.arange(18, dtype=np.int64),
+                               np.zeros(6, bool))[0].astype(np.float64)
     own = os_n.copy()
     own[:, 2] = 0.0  # projected onto the plane of the normal +z, then normalized
     own /= np.linalg.norm(own, axis=1, keepdims=True)
@@ -255,6 +258,12 @@ def test_no_triangle_and_one_triangle(t_count):
 
 def _mesh(rng: np.random.Generator, kind: str):
     """Unwelded corners of a bumpy, randomly sized grid of one of the classes named above."""
+    v, n, uv, t = _indexed_mesh(rng, kind)
+    return v[t], n[t], uv[t]
+
+
+def _indexed_mesh(rng: np.random.Generator, kind: str):
+    """`_mesh` before unwelding: (positions, normals, uvs per grid vertex, corners (C,))."""
     nx, ny = (int(k) for k in rng.integers(2, 12, 2))
     v, tri = plane_grid(nx, ny)
     v = v.astype(np.float32)
@@ -275,8 +284,46 @@ def _mesh(rng: np.random.Generator, kind: str):
         n[rng.integers(len(n), size=2)] = np.nan
     elif kind == "huge":
         v *= np.float32(1e19)  # squared lengths overflow float32
-    t = tri.reshape(-1)
-    return v[t], n[t], uv[t].astype(np.float32)
+    return v, n, uv.astype(np.float32), tri.reshape(-1)
+
+
+_KINDS = ["plain", "mirrored", "noisy uv", "zero uv area", "degenerate", "nan normal", "huge"]
+
+
+def _same_result(got: mk.MikkResult, want: mk.MikkResult) -> None:
+    assert got.tangent.tobytes() == want.tangent.tobytes()
+    np.testing.assert_array_equal(got.orient, want.orient)
+    np.testing.assert_array_equal(got.valid, want.valid)
+    assert (got.degenerate_triangles, got.group_with_any_triangles, got.groups,
+            got.ordered_groups, got.split_corners) == (
+        want.degenerate_triangles, want.group_with_any_triangles, want.groups,
+        want.ordered_groups, want.split_corners)
+
+
+@pytest.mark.parametrize("kind", _KINDS)
+def test_corners_indexing_source_vertices_give_the_gathered_corners_result(kind):
+    """Every kernel reads a corner's attributes through its index: the same bits as on the
+    gathered rows, with normals indexed by the corners or given per corner."""
+    rng = np.random.default_rng(100 + len(kind))
+    for _ in range(8):
+        v, n, uv, t = _indexed_mesh(rng, kind)
+        want = mk.generate(v[t], n[t], uv[t])
+        _same_result(mk.generate(v, n, uv, corners=t), want)
+        _same_result(mk.generate(v, n[t], uv, corners=t.astype(np.uint32),
+                                 normal_corners=np.arange(t.size)), want)
+
+
+def test_a_corner_index_out_of_range_is_refused():
+    v, n, uv, t = _indexed_mesh(np.random.default_rng(5), "plain")
+    for bad in (v.shape[0], -1):
+        corners = t.copy()
+        corners[4] = bad
+        with pytest.raises(ValueError, match="out of range"):
+            mk.generate(v, n, uv, corners=corners)
+    with pytest.raises(ValueError, match="out of range"):
+        mk.generate(v, n[:3], uv, corners=t, normal_corners=t)
+    with pytest.raises(ValueError, match="3\\*T"):
+        mk.generate(v, n, uv, corners=t[:-1])
 
 
 @pytest.fixture(scope="module")
@@ -287,8 +334,7 @@ def reference_c(tmp_path_factory):
     return exe
 
 
-@pytest.mark.parametrize("kind", ["plain", "mirrored", "noisy uv", "zero uv area", "degenerate",
-                                  "nan normal", "huge"])
+@pytest.mark.parametrize("kind", _KINDS)
 def test_kernel_matches_the_reference_c_corner_by_corner(kind, reference_c):
     rng = np.random.default_rng(len(kind))
     for _ in range(12):

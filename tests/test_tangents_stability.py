@@ -201,7 +201,7 @@ def test_final_pass_is_the_float64_array_statement_bit_for_bit(dtype):
     x[rng.random(c) < 0.02] *= dtype(1e-7)  # projections around the usable length
     negative, ok = rng.random(c) < 0.5, rng.random(c) < 0.9
     out = np.empty((c, 4), np.float32)
-    fallback = tangents._finish(x, negative, ok, n, out)
+    fallback = tangents._finish(x, negative, ok, n, np.arange(n.shape[0]), out)
     with np.errstate(all="ignore"):
         want, want_fallback = _finish_as_arrays(x, negative, ok, n)
     assert want_fallback > 0.1 * c, "the fallback must be exercised for this to mean anything"
@@ -222,3 +222,24 @@ def test_one_million_triangles(method):
     assert_contract(tan, n)
     assert stats.fallback_corners == 0
     print(f"\n{method}: 1M triangles in {elapsed:.2f} s")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_corners_indexing_source_vertices_give_the_gathered_tangents(method):
+    """The stage on source vertices plus corner indices is the stage on the gathered corners,
+    bit for bit, with the normals indexed by the corners or per corner (flat normals)."""
+    rng = np.random.default_rng(31)
+    v, tris = plane_grid(9, 7, size=(1.0, 1.0))
+    p = v.astype(np.float32)
+    p[:, 2] = rng.normal(size=p.shape[0]).astype(np.float32) * 0.2
+    n = (rng.normal(size=p.shape) * 0.3 + [0, 0, 1]).astype(np.float32)
+    n[3] = 0.0  # a zero normal: the fallback, read through the index
+    uv = np.abs(p[:, :2] - 0.5).astype(np.float32)  # mirrored seams: w differs across
+    c = tris.reshape(-1)
+    want, want_stats = corner_tangents_with_stats(p[c], n[c], uv[c], method)
+    assert set(want[:, 3].tolist()) == {-1.0, 1.0}
+    got, stats = corner_tangents_with_stats(p, n, uv, method, corners=c)
+    assert got.tobytes() == want.tobytes() and stats == want_stats
+    got, stats = corner_tangents_with_stats(p, n[c], uv, method, corners=c,
+                                            normal_corners=np.arange(c.size))
+    assert got.tobytes() == want.tobytes() and stats == want_stats
