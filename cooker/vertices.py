@@ -213,16 +213,57 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
               zeros if uv0 is None else uv0, zeros if uv1 is None else uv1]
     _, source_id = group_rows(*shared)
     del zeros, shared
-    id_type = np.uint32 if n_src < 1 << 32 else np.int64
-    own = [out_tangents] if corner_normals is None else [corner_normals, out_tangents]
-    first, ids = group_rows(source_id.astype(id_type)[corners], *own)
-    del source_id
+    own = [] if corner_normals is None else [corner_normals]
+    if _fold_source_ids(out_tangents, source_id, corners):
+        # Each corner's key is its tangent row with the source vertex's id in w's place.
+        first, ids = group_rows(out_tangents, *own)
+        corner_tangents = _unfold_tangents(out_tangents[first])
+    else:
+        id_type = np.uint32 if n_src < 1 << 32 else np.int64
+        first, ids = group_rows(source_id.astype(id_type)[corners], out_tangents, *own)
+        corner_tangents = out_tangents[first]
+    del source_id, out_tangents
     at = corners[first]
     vertices = _pack(first.shape[0], src.positions[at],
                      corner_normals[first] if source_normals is None else source_normals[at],
-                     None if uv0 is None else uv0[at], out_tangents[first],
+                     None if uv0 is None else uv0[at], corner_tangents,
                      None if uv1 is None else uv1[at])
     return PrimitiveVertices(vertices, ids.reshape(-1, 3), int(corners.shape[0]), grouped=True)
+
+
+_SIGN = np.uint32(0x80000000)
+_ONE_BITS = np.uint32(0x3F800000)  # 1.0f
+
+
+def _fold_source_ids(tangents: np.ndarray, source_id: np.ndarray, corners: np.ndarray) -> bool:
+    """Put each corner's source vertex id into its tangent's w bits, keeping w's sign bit, in
+    place, where that loses nothing: every w is exactly +-1.0 (the tangent stage's invariant)
+    and every id fits 31 bits. Returns whether it did (else `tangents` is untouched).
+
+    Why: the corners' key is (source vertex, tangent); as a separate id column it made the
+    key 20 bytes, copied to 24 per corner by the grouping (72 MB for a 1M-triangle mesh) next
+    to the tangents themselves. Folded, the tangent array is the key, copied by no one, and
+    two keys are equal exactly where (id, tangent) are.
+    """
+    if source_id.shape[0] and int(source_id.max()) >= 1 << 31:
+        return False
+    w = tangents.view(np.uint32)[:, 3]
+    for lo in range(0, w.shape[0], _BLOCK):  # check every w first: the fold is in place
+        if np.any((w[lo:lo + _BLOCK] & ~_SIGN) != _ONE_BITS):
+            return False
+    ids = source_id.astype(np.uint32)
+    for lo in range(0, w.shape[0], _BLOCK):  # blocks: no corner-sized temporaries
+        block = w[lo:lo + _BLOCK]
+        np.bitwise_or(block & _SIGN, ids[corners[lo:lo + _BLOCK]], out=block)
+    return True
+
+
+def _unfold_tangents(folded: np.ndarray) -> np.ndarray:
+    """The tangent rows `_fold_source_ids` folded, with w restored to +-1.0."""
+    w = folded.view(np.uint32)[:, 3]
+    w &= _SIGN
+    w |= _ONE_BITS
+    return folded
 
 
 def _pack(n: int, positions: np.ndarray, normals: np.ndarray, uv0: np.ndarray | None,

@@ -7,6 +7,7 @@ import pytest
 
 from cooker import group_rows as kernel
 from cooker.group_rows import group_rows
+from cooker.vertices import _fold_source_ids, _unfold_tangents
 from runtime import format as fmt
 
 
@@ -76,3 +77,35 @@ def test_empty_and_mismatched_input() -> None:
         group_rows(np.zeros((3, 3), np.float32), np.zeros((2, 1), np.float32))
     with pytest.raises(ValueError, match="at least one column"):
         group_rows()
+
+
+@pytest.mark.parametrize("n", [3_000, 200_000])
+def test_source_ids_folded_into_w_group_corners_as_the_separate_id_column(n: int) -> None:
+    """The corner path's key (source vertex, tangent) with the id in w's bits: the same groups
+    and numbering as the id as a column of its own, and the tangents come back bit for bit."""
+    rng = np.random.default_rng(n)
+    source_id = rng.integers(0, n // 6, n // 3)  # source vertices that repeat
+    corners = rng.integers(0, source_id.size, n)
+    tangents = rng.integers(0, 3, (n, 4)).astype(np.float32)
+    tangents[:, 3] = np.where(rng.random(n) < 0.5, -1.0, 1.0)
+    tangents[::7, 1] = -0.0  # a signed zero is its own key, as in the 56-byte records
+    want_first, want_ids = group_rows(source_id.astype(np.uint32)[corners], tangents)
+    folded = tangents.copy()
+    assert _fold_source_ids(folded, source_id, corners)
+    first, ids = group_rows(folded)
+    np.testing.assert_array_equal(first, want_first)
+    np.testing.assert_array_equal(ids, want_ids)
+    assert _unfold_tangents(folded[first]).tobytes() == tangents[first].tobytes()
+
+
+def test_source_ids_are_not_folded_where_that_would_lose_information() -> None:
+    rng = np.random.default_rng(3)
+    corners = rng.integers(0, 50, 300)
+    tangents = np.tile(np.float32([1, 0, 0, -1]), (300, 1))
+    tangents[250, 3] = 0.5  # not +-1: w's bits are part of the key
+    before = tangents.tobytes()
+    assert not _fold_source_ids(tangents, np.arange(50), corners)
+    assert tangents.tobytes() == before, "a refused fold leaves the tangents as they were"
+    tangents[250, 3] = 1.0
+    assert not _fold_source_ids(tangents, np.int64(1) << np.arange(50) % 32, corners)
+    assert _fold_source_ids(tangents, np.arange(50), corners)
