@@ -3,9 +3,8 @@
 
 The bound is a fixed allowance (the interpreter, numpy, numba and the compiled kernels: the peak
 of a cook whose file is a few hundred KB, measured here in the same way and with the same
-tangent option) plus a multiple of the output. A cook that generates no tangent meets the goal,
-`TARGET_FACTOR`; one with MikkTSpace tangents is still held up by that stage's own per-corner
-working set, hence its looser `GUARD_FACTOR`.
+tangent option) plus a multiple of the output, near the goal of `TARGET_FACTOR` with or without
+generated tangents.
 """
 
 from __future__ import annotations
@@ -23,10 +22,12 @@ from cooker.scene_graph import traverse
 from tests.support.gltf import GltfBuilder
 from tests.support.peak_memory import cook_measured
 
-GUARD_FACTOR = 16
+TANGENT_FACTOR = 5
 """Peak above the fixed allowance, in multiples of the output, of a cook generating MikkTSpace
-tangents: ~12x at 200k triangles (~27x before the cook stopped building a 56-byte record per
-corner and copying the geometry four times on the way to the file)."""
+tangents, at 1M triangles: ~4.4x (6.5x while the tangent stage read per-corner copies of the
+positions, normals and uvs, and the corners' grouping key held the source vertex's id in a
+column of its own; ~27x before the cook stopped building a 56-byte record per corner and
+copying the geometry four times on the way to the file)."""
 TARGET_FACTOR = 4
 NO_TANGENT_FACTOR = 5
 """The same for a cook that generates no tangent, at 1M triangles: ~4.6x (7.8x while the asset's
@@ -69,10 +70,10 @@ def _assert_within(excess: int, out: int, factor: int) -> None:
         f"goal {TARGET_FACTOR}x)")
 
 
-def test_generated_tangent_cook_peak_stays_within_a_multiple_of_its_output(
+def test_generated_tangent_cook_peaks_near_four_times_its_output(
         tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
-    excess, out, _ = _excess(tmp_path, mirrored_torus(200_000), "always", fixed_allowance)
-    _assert_within(excess, out, GUARD_FACTOR)
+    excess, out, _ = _excess(tmp_path, mirrored_torus(1_000_000), "always", fixed_allowance)
+    _assert_within(excess, out, TANGENT_FACTOR)
     assert fixed_allowance["always"] <= 256 << 20, (
         f"fixed allowance {fixed_allowance['always'] >> 20} MiB")
 
@@ -129,8 +130,9 @@ def test_memory_estimate_is_never_below_the_measured_peak(
 
 
 def test_default_memory_budget_admits_a_4m_triangle_tangent_cook(tmp_path: Path) -> None:
-    """Measured: ~2.0 GiB resident for a 152 MiB file; the estimate was once 2x that, over the
-    default 4 GiB."""
+    """Measured: ~0.8 GiB resident for a 153 MiB file (~2.0 GiB before the tangent stage read
+    the source vertices through the corners); the estimate once came to 2x that 2.0 GiB, over
+    the default 4 GiB."""
     src = write_torus_glb(tmp_path / "torus.glb", mirrored_torus(4_000_000))
     assert _estimate(src, "always") <= Limits().max_memory
 
