@@ -181,6 +181,7 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
     else:
         uses = np.bincount(corners, minlength=n_src)
         source_normals = _unit_normals(src.normals, stats, uses)
+        del uses  # 8 bytes a source vertex, not to be alive at the tangent stage's peak
         corner_normals = None
         decoded = None
 
@@ -216,13 +217,15 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
     own = [] if corner_normals is None else [corner_normals]
     if _fold_source_ids(out_tangents, source_id, corners):
         # Each corner's key is its tangent row with the source vertex's id in w's place.
+        del source_id  # in the key now: not alive during the grouping
         first, ids = group_rows(out_tangents, *own)
         corner_tangents = _unfold_tangents(out_tangents[first])
     else:
         id_type = np.uint32 if n_src < 1 << 32 else np.int64
         first, ids = group_rows(source_id.astype(id_type)[corners], out_tangents, *own)
+        del source_id
         corner_tangents = out_tangents[first]
-    del source_id, out_tangents
+    del out_tangents
     at = corners[first]
     vertices = _pack(first.shape[0], src.positions[at],
                      corner_normals[first] if source_normals is None else source_normals[at],
