@@ -286,27 +286,9 @@ class Device:
         self.queue_family = chosen.queue_family
         self.info = _device_info(self.physical, chosen)
         self._memory_types = _memory_types(self.physical)
-        pool_info = vk.new("VkCommandPoolCreateInfo", keep,
-                           sType=vk.VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO,
-                           flags=vk.VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT,
-                           queueFamilyIndex=chosen.queue_family)
-        pool = vk.ffi.new("VkCommandPool *")
-        vk.check(vk.lib.vkCreateCommandPool(self.device, pool_info, vk.ffi.NULL, pool),
-                 "vkCreateCommandPool")
-        self.command_pool = pool[0]
-        alloc = vk.new("VkCommandBufferAllocateInfo", keep,
-                       sType=vk.VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO,
-                       commandPool=self.command_pool, level=vk.VK_COMMAND_BUFFER_LEVEL_PRIMARY,
-                       commandBufferCount=1)
-        cmd = vk.ffi.new("VkCommandBuffer *")
-        vk.check(vk.lib.vkAllocateCommandBuffers(self.device, alloc, cmd),
-                 "vkAllocateCommandBuffers")
-        self.cmd = cmd[0]
-        fence_info = vk.new("VkFenceCreateInfo", keep, sType=vk.VK_STRUCTURE_TYPE_FENCE_CREATE_INFO)
-        fence = vk.ffi.new("VkFence *")
-        vk.check(vk.lib.vkCreateFence(self.device, fence_info, vk.ffi.NULL, fence),
-                 "vkCreateFence")
-        self.fence = fence[0]
+        self.command_pool = vk.create_command_pool(self.device, chosen.queue_family)
+        self.cmd = vk.allocate_command_buffer(self.device, self.command_pool)
+        self.fence = vk.create_fence(self.device)
 
     @property
     def name(self) -> str:
@@ -485,17 +467,9 @@ class Device:
         """Record into a command buffer of its own and submit it, without waiting: the caller
         goes on (queueing the next build while copies land) and ends it with `finish`."""
         keep: list[Any] = []
-        alloc = vk.new("VkCommandBufferAllocateInfo", keep,
-                       sType=vk.VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO,
-                       commandPool=self.command_pool, level=vk.VK_COMMAND_BUFFER_LEVEL_PRIMARY,
-                       commandBufferCount=1)
-        cmd = vk.ffi.new("VkCommandBuffer[]", 1)
-        vk.check(vk.lib.vkAllocateCommandBuffers(self.device, alloc, cmd),
-                 "vkAllocateCommandBuffers")
-        fence_info = vk.new("VkFenceCreateInfo", keep, sType=vk.VK_STRUCTURE_TYPE_FENCE_CREATE_INFO)
-        fence = vk.ffi.new("VkFence[]", 1)
-        vk.check(vk.lib.vkCreateFence(self.device, fence_info, vk.ffi.NULL, fence),
-                 "vkCreateFence")
+        cmd = vk.ffi.new("VkCommandBuffer[]", [vk.allocate_command_buffer(self.device,
+                                                                         self.command_pool)])
+        fence = vk.ffi.new("VkFence[]", [vk.create_fence(self.device)])
         sub = Submission(cmd=cmd, fence=fence)
         try:
             begin = vk.new("VkCommandBufferBeginInfo", keep,

@@ -75,15 +75,7 @@ class Lane:
         self._next = 0
         self.waited_s = 0.0
         """Seconds this lane's tasks waited for a copy to free a slot: the bus was the limit."""
-        keep: list[Any] = []
-        pool_info = vk.new("VkCommandPoolCreateInfo", keep,
-                           sType=vk.VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO,
-                           flags=vk.VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT,
-                           queueFamilyIndex=device.queue_family)
-        pool = vk.ffi.new("VkCommandPool *")
-        vk.check(vk.lib.vkCreateCommandPool(device.device, pool_info, vk.ffi.NULL, pool),
-                 "vkCreateCommandPool")
-        self.pool = pool[0]
+        self.pool = vk.create_command_pool(device.device, device.queue_family)
         try:
             for _ in range(slots):
                 self.slots.append(self._slot(slot_bytes))
@@ -93,25 +85,15 @@ class Lane:
 
     def _slot(self, nbytes: int) -> Slot:
         d = self.device
-        keep: list[Any] = []
-        alloc = vk.new("VkCommandBufferAllocateInfo", keep,
-                       sType=vk.VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO,
-                       commandPool=self.pool, level=vk.VK_COMMAND_BUFFER_LEVEL_PRIMARY,
-                       commandBufferCount=1)
-        cmd = vk.ffi.new("VkCommandBuffer *")
-        vk.check(vk.lib.vkAllocateCommandBuffers(d.device, alloc, cmd),
-                 "vkAllocateCommandBuffers")
-        fence_info = vk.new("VkFenceCreateInfo", keep,
-                            sType=vk.VK_STRUCTURE_TYPE_FENCE_CREATE_INFO)
-        fence = vk.ffi.new("VkFence *")
-        vk.check(vk.lib.vkCreateFence(d.device, fence_info, vk.ffi.NULL, fence), "vkCreateFence")
+        cmd = vk.allocate_command_buffer(d.device, self.pool)
+        fence = vk.create_fence(d.device)
         try:
             buf = d.create_buffer(nbytes, vk.VK_BUFFER_USAGE_TRANSFER_SRC_BIT, host="pinned",
                                   device_address=False)
         except BaseException:
-            vk.lib.vkDestroyFence(d.device, fence[0], vk.ffi.NULL)
+            vk.lib.vkDestroyFence(d.device, fence, vk.ffi.NULL)
             raise
-        return Slot(buffer=buf, view=buf.view(), cmd=cmd[0], fence=fence[0])
+        return Slot(buffer=buf, view=buf.view(), cmd=cmd, fence=fence)
 
     @property
     def slot_bytes(self) -> int:

@@ -304,6 +304,36 @@ class DeviceProcs:
         return pfn
 
 
+def create_command_pool(device: Any, family: int) -> Any:
+    """A command pool of queue family `family` whose buffers can be reset one by one."""
+    keep: list[Any] = []
+    info = new("VkCommandPoolCreateInfo", keep, sType=VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO,
+               flags=VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT, queueFamilyIndex=family)
+    pool = ffi.new("VkCommandPool *")
+    check(lib.vkCreateCommandPool(device, info, ffi.NULL, pool), "vkCreateCommandPool")
+    return pool[0]
+
+
+def allocate_command_buffer(device: Any, pool: Any) -> Any:
+    """One primary command buffer from `pool` (freed with the pool, or vkFreeCommandBuffers)."""
+    keep: list[Any] = []
+    info = new("VkCommandBufferAllocateInfo", keep,
+               sType=VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO, commandPool=pool,
+               level=VK_COMMAND_BUFFER_LEVEL_PRIMARY, commandBufferCount=1)
+    cmd = ffi.new("VkCommandBuffer *")
+    check(lib.vkAllocateCommandBuffers(device, info, cmd), "vkAllocateCommandBuffers")
+    return cmd[0]
+
+
+def create_fence(device: Any) -> Any:
+    """An unsignaled fence."""
+    keep: list[Any] = []
+    info = new("VkFenceCreateInfo", keep, sType=VK_STRUCTURE_TYPE_FENCE_CREATE_INFO)
+    fence = ffi.new("VkFence *")
+    check(lib.vkCreateFence(device, info, ffi.NULL, fence), "vkCreateFence")
+    return fence[0]
+
+
 def buffer_device_address(device: Any, buffer: Any) -> int:
     """vkGetBufferDeviceAddress through the raw function: the binding's wrapper returns its input
     struct instead of the address."""
