@@ -213,10 +213,12 @@ class DaskExecutor:
                 for fut in batch:
                     pending.discard(fut)
                     i = where[fut.key]
-                    if fut.status == "finished":
+                    exc = None if fut.status == "finished" else _exception(fut)
+                    if exc is None:
+                        # Finished, also where the status said otherwise as we looked: a key
+                        # lost with a dying worker is computed again and may land meanwhile.
                         result = fut.result()
                     else:
-                        exc = _exception(fut)
                         lost_with_cluster = (KilledWorker, TaskCancelled, FutureCancelled, OSError)
                         if isinstance(exc, lost_with_cluster):
                             # The cluster, not the asset: its worker died, or the result was
@@ -292,9 +294,9 @@ def _allowed_failures(dask_scheduler: Any = None) -> int:
     return int(getattr(dask_scheduler, "allowed_failures", 3))
 
 
-def _exception(fut: Any) -> BaseException:
+def _exception(fut: Any) -> BaseException | None:
     """The error of a task that did not finish: its exception, or why it was cancelled (the
-    scheduler lost it: a dropped connection, a restart)."""
+    scheduler lost it: a dropped connection, a restart); None where it finished after all."""
     from asyncio import CancelledError
 
     try:
