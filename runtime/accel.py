@@ -597,8 +597,12 @@ def build_blas(device: Device, inputs: BlasInputs, plan: BuildPlan, owned: Owned
     if not inputs.count:
         return 0.0
     waves = [(s, e, k) for k, (s, e) in enumerate(plan.batches)]
-    return device.submit(lambda cmd: [_record_wave(device, inputs, owned, waves, w, cmd)
-                                      for w in range(len(waves))])
+
+    def record(cmd: Any) -> None:
+        for w in range(len(waves)):
+            _record_wave(device, inputs, owned, waves, w, cmd)
+
+    return device.submit(record)
 
 
 def build_blas_waves(device: Device, inputs: BlasInputs, owned: Owned,
@@ -776,12 +780,18 @@ def write_tlas_instances(device: Device, tables: Tables, instances: np.ndarray,
     gid = instances["group_id"].astype(np.intp)
     if n and gid.max() >= len(blas_address):  # checked in `read_tables`; kept as a guard
         raise _fail(tables, "a TLAS instance names a group that does not exist")
-    # The SBT offset field alone: `fmt.unpack_tlas_words` splits all four fields, which cost
-    # 1.6 ms per 100k instances here against 0.1 ms for this one masked maximum.
-    sbt = instances["sbt_offset_flags"] & np.uint32(fmt.MAX_SBT_OFFSET)
-    max_sbt = int(sbt.max()) if n else 0
+    max_sbt = _max_sbt_offset(instances)
     words[:, col] = blas_address[gid]
     return max_sbt, finish_tlas_table(device, buffers)
+
+
+def _max_sbt_offset(instances: np.ndarray) -> int:
+    """The largest SBT record offset a TLAS instance selects (the trace pipeline sizes its hit
+    region from it). The SBT offset field alone: `fmt.unpack_tlas_words` splits all four
+    fields, which cost 1.6 ms per 100k instances against 0.1 ms for this masked maximum."""
+    if not len(instances):
+        return 0
+    return int((instances["sbt_offset_flags"] & np.uint32(fmt.MAX_SBT_OFFSET)).max())
 
 
 def copy_for_patch(device: Device, cmd: Any, buffers: dict[str, Buffer]) -> None:
@@ -802,8 +812,7 @@ def patch_on_device(device: Device, instances: np.ndarray, blas_address: np.ndar
     `build_tlas` runs first. The table on the device is the checked one (`copy_for_patch`).
     Returns the largest SBT record offset (read from the checked host copy) and the prelude."""
     n = len(instances)
-    sbt = instances["sbt_offset_flags"] & np.uint32(fmt.MAX_SBT_OFFSET)
-    max_sbt = int(sbt.max()) if n else 0
+    max_sbt = _max_sbt_offset(instances)
     table = np.ascontiguousarray(blas_address if len(blas_address) else np.zeros(1, np.uint64))
     addresses = buffers["blas_addresses"] = upload_table(
         device, table, vk.VK_BUFFER_USAGE_STORAGE_BUFFER_BIT
