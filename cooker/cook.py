@@ -364,7 +364,9 @@ def _cook_primitives(source_meshes: list[list[SourcePrimitive]], materials: Mate
     for group, prims in enumerate(source_meshes):  # a glTF mesh, or a further morph pose
         prims.reverse()
         while prims:
-            src = prims.pop()  # dropped once cooked: its decoded arrays go with it
+            # Dropped once cooked, its decoded arrays with it. A copy of the record: the vertex
+            # stage may take arrays over from it, and a morph pose can list one primitive twice.
+            src = dataclasses.replace(prims.pop())
             if not src.is_triangles:
                 continue
             mat = materials.index(src.material)

@@ -53,23 +53,29 @@ PROBE_BUDGET_PER_ROW = 8
 spread hash averages under 1.5 at the table's load of at most 1/2)."""
 
 
-def group_rows(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(first (G,) int64, ids (N,) int64) of the rows of `columns`; see the module invariants.
+def group_rows(*columns: np.ndarray, ids_dtype: type[np.signedinteger] = np.int64
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(first (G,) int64, ids (N,) `ids_dtype`) of the rows of `columns`; see the module
+    invariants.
 
     Each column is an array whose first axis is the row (a structured array, or (N, k) numbers
-    of any dtype); a row's key is its bytes in every column, in order.
+    of any dtype); a row's key is its bytes in every column, in order. ``ids_dtype=np.int32``
+    halves the ids where N fits it (int64 beyond): for a caller whose peak is the grouping of
+    millions of rows.
     """
     if not columns:
         raise ValueError("group_rows needs at least one column")
     n = columns[0].shape[0]
+    ids_dtype = ids_dtype if n <= np.iinfo(ids_dtype).max else np.int64
     if n == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=ids_dtype)
     words = _row_words(columns)
     if use_compiled(n):
-        found = _group_compiled(words, None)
+        found = _group_compiled(words, None, ids_dtype)
         if found is not None:
             return found[0], found[1]
-    return _group_sorted(words)
+    first, ids = _group_sorted(words)
+    return first, ids.astype(ids_dtype, copy=False)
 
 
 def group_records(records: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -101,17 +107,19 @@ def group_rows_sorted(*columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return _group_sorted(_row_words(columns))
 
 
-def _group_compiled(words: np.ndarray, dtype: np.dtype | None
+def _group_compiled(words: np.ndarray, dtype: np.dtype | None,
+                    ids_dtype: type[np.signedinteger] = np.int64
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The compiled grouping, or None where it cannot prove its result (then sort); with a
-    `dtype` (whole words), the distinct rows as records of it, else an empty third array."""
+    `dtype` (whole words), the distinct rows as records of it, else an empty third array.
+    `ids_dtype` must hold every row index (the ids hold earlier rows first)."""
     from . import kernels
 
     n, w = words.shape
     if n >= 1 << 32:  # a table entry holds the group + 1 in 32 bits
         return None
     hashes = np.empty(n, dtype=np.uint64)
-    ids = np.empty(n, dtype=np.int64)
+    ids = np.empty(n, dtype=ids_dtype)
     distinct_at_most = kernels.row_hashes(words, hashes, ids)
     # Load at most 1/2 whatever the data: one probe and one cache miss a row, mostly.
     table = np.zeros(1 << max(10, (2 * distinct_at_most - 1).bit_length()), dtype=np.uint64)

@@ -181,11 +181,15 @@ def generate(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
 
 
 def _corner_index(index: np.ndarray | None, rows: int, limit: int) -> np.ndarray:
-    """(C,) int64 row per corner: `index` checked to lie in [0, limit) (the kernels read
-    through it unchecked), or 0 .. rows - 1 where None."""
+    """(C,) row per corner: `index` checked to lie in [0, limit) (the kernels read through it
+    unchecked), or 0 .. rows - 1 where None. int32 indices stay int32: a widened copy, 8
+    bytes a corner, would be alive under every step up to the accumulation, this module's
+    peak; other dtypes become int64."""
     if index is None:
         return np.arange(rows, dtype=np.int64)
-    out = np.ascontiguousarray(index, dtype=np.int64).reshape(-1)
+    index = np.asarray(index)
+    keep = index.dtype if index.dtype in (np.int32, np.int64) else np.int64
+    out = np.ascontiguousarray(index, dtype=keep).reshape(-1)
     if out.size and (int(out.min()) < 0 or int(out.max()) >= limit):
         raise ValueError("a corner index is out of range")
     return out

@@ -106,8 +106,12 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray, method: str,
         raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
 
     c = xyz.shape[0]
+    # The caller's index dtype where it is an integer one (int32 corners are half the bytes,
+    # and a widened copy would sit under `out`, this stage's peak).
     ni = (np.arange(c, dtype=np.int64) if normal_rows is None
-          else np.ascontiguousarray(normal_rows, dtype=np.int64).reshape(-1))
+          else np.ascontiguousarray(normal_rows).reshape(-1))
+    if ni.dtype.kind not in "iu":
+        ni = ni.astype(np.int64)
     out = np.empty((c, 4), dtype=np.float32)
     fallback = _finish(xyz, negative, ok, n, ni, out)
     stats = TangentStats(method=method, corners=c, fallback_corners=int(fallback), **extra)

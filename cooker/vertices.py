@@ -85,7 +85,7 @@ class PrimitiveVertices(NamedTuple):
     """One primitive's packed vertices and its triangles into them, before the exact weld."""
 
     vertices: np.ndarray  # (N,) VERTEX_DTYPE
-    triangles: np.ndarray  # (T, 3) int64 into `vertices`
+    triangles: np.ndarray  # (T, 3) int64, or int32 from the corner path, into `vertices`
     input_vertices: int
     """Vertices the weld starts from: the source's, or one per corner on the corner path."""
     grouped: bool
@@ -98,7 +98,8 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
     """One primitive's complete vertices (see `PrimitiveVertices`).
 
     Why per primitive and complete: every vertex of the file has all five attributes, finite,
-    so no consumer needs a per-attribute presence flag or a default of its own.
+    so no consumer needs a per-attribute presence flag or a default of its own. The corner
+    path (flat normals, generated tangents) takes `src.triangles` over and leaves it None.
     """
     assert src.triangles is not None
     tri = src.triangles
@@ -130,6 +131,7 @@ def build_vertices(src: SourcePrimitive, material: MaterialInfo, options: Vertex
     generate = wants and tangent_uv is not None and tri.shape[0] > 0
 
     if flat or generate:
+        del tri  # the corner path takes the triangles over from `src` (`_take_corners`)
         return _corner_vertices(src, record, stats, options, generate=generate, uv=(uv0, uv1),
                                 tangent_uv=tangent_uv, uv_set=uv_set)
     normals = _unit_normals(normals, stats)
@@ -166,13 +168,12 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
     """
     from .group_rows import group_rows
 
-    assert src.triangles is not None
-    corners = src.triangles.reshape(-1)
+    corners = _take_corners(src)
     uv0, uv1 = uv
     n_src = src.positions.shape[0]
     flat = src.normals is None
     if flat:
-        corner_normals, zero_area = flat_normals(src.positions, src.triangles)
+        corner_normals, zero_area = flat_normals(src.positions, corners.reshape(-1, 3))
         stats.zero_normals_replaced += 3 * int(np.count_nonzero(zero_area))
         stats.flat_normal_primitives += 1  # glTF: a provided TANGENT is ignored here
         decoded = corner_normals
@@ -212,17 +213,18 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
     zeros = np.zeros((n_src, 2), np.float32)
     shared = [src.positions, *([] if source_normals is None else [source_normals]),
               zeros if uv0 is None else uv0, zeros if uv1 is None else uv1]
-    _, source_id = group_rows(*shared)
+    source_id = group_rows(*shared)[1]
     del zeros, shared
     own = [] if corner_normals is None else [corner_normals]
     if _fold_source_ids(out_tangents, source_id, corners):
         # Each corner's key is its tangent row with the source vertex's id in w's place.
         del source_id  # in the key now: not alive during the grouping
-        first, ids = group_rows(out_tangents, *own)
+        first, ids = group_rows(out_tangents, *own, ids_dtype=np.int32)
         corner_tangents = _unfold_tangents(out_tangents[first])
     else:
         id_type = np.uint32 if n_src < 1 << 32 else np.int64
-        first, ids = group_rows(source_id.astype(id_type)[corners], out_tangents, *own)
+        first, ids = group_rows(source_id.astype(id_type)[corners], out_tangents, *own,
+                                ids_dtype=np.int32)
         del source_id
         corner_tangents = out_tangents[first]
     del out_tangents
@@ -232,6 +234,21 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
                      None if uv0 is None else uv0[at], corner_tangents,
                      None if uv1 is None else uv1[at])
     return PrimitiveVertices(vertices, ids.reshape(-1, 3), int(corners.shape[0]), grouped=True)
+
+
+def _take_corners(src: SourcePrimitive) -> np.ndarray:
+    """The primitive's corners, (3T,) int32 where every vertex index fits (int64 beyond), taken
+    from `src`, whose `triangles` becomes None: the corner path consumes the primitive.
+
+    Why: the decoded triangles are int64, 24 bytes a triangle. The corner path's peak is the
+    corner grouping, under the tangents and the grouping's own arrays; the decoded triangles
+    alive there were 11% of a 4M-triangle cook's peak, and half of them is all it needs.
+    """
+    assert src.triangles is not None
+    triangles, src.triangles = src.triangles, None
+    if src.positions.shape[0] <= np.iinfo(np.int32).max:
+        return triangles.reshape(-1).astype(np.int32)
+    return triangles.reshape(-1)
 
 
 _SIGN = np.uint32(0x80000000)

@@ -16,6 +16,7 @@ from cooker.cli import main
 from cooker.cook import CookOptions, cook
 from cooker.errors import Code, CookError
 from cooker.validate import make_config, validate_file
+from cooker.vertices import VertexOptions
 from tests.support import production as pr
 
 SOURCE = CookOptions(order="source")  # corners of two cooks align triangle by triangle
@@ -126,6 +127,20 @@ def test_instances_with_different_node_weights_are_separate_groups(tmp_path: Pat
     tops = [got["meshes"]["aabb_max"][g][2] for g in range(3)]
     assert tops == pytest.approx([0.5, 0.0, 0.25])
     assert [p["group"] for p in got["metadata"]["morph"]["poses"]] == [0, 1, 2]
+
+
+def test_every_pose_group_of_a_primitive_cooks_on_the_corner_path(tmp_path: Path) -> None:
+    """Generated tangents take the corner path, which takes a primitive's decoded triangles
+    over as it cooks: each pose group (the all-zero pose is the decoded primitive itself)
+    still cooks from its own, the same as without tangents."""
+    src = pr.morph_quad(tmp_path / "m.gltf", node_weights=[None, [0.0], [1.0], [0.5]])
+    plain = _cook(tmp_path, src)
+    got = _cook(tmp_path, src, CookOptions(order="source",
+                                           vertex=VertexOptions(tangents="always")))
+    assert got["meshes"]["group_id"].tolist() == [0, 1, 2]
+    assert got["instances"]["mesh_id"].tolist() == [0, 1, 0, 2]
+    np.testing.assert_array_equal(got["corners"]["position"], plain["corners"]["position"])
+    assert [t["mesh"] for t in got["metadata"]["primitives"]] == [0, 0, 0]
 
 
 def test_morph_weights_of_the_wrong_length_are_coded(tmp_path: Path) -> None:
