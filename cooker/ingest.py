@@ -30,17 +30,21 @@ from .triangulate import TRIANGLE_MODES, TRIANGLES, triangle_list
 ATTRIBUTE_WIDTHS = {"POSITION": 3, "NORMAL": 3, "TANGENT": 4, "TEXCOORD_0": 2, "TEXCOORD_1": 2}
 
 # Peak resident bytes of one primitive's cook (decode, vertices, weld, order, its share of the
-# tables and the file) above the interpreter's, from declared counts. Fitted on tori of 10^6 and
-# 4x10^6 triangles, indexed (a vertex per 2 triangles) and as a triangle soup (3 vertices per
-# triangle), each term rounded up by 15% or more: kept vertices ~120 bytes per vertex plus
-# ~123 per triangle; unwelded (flat normals) ~156 per corner; MikkTSpace ~160 per corner with its
-# unwelding, the fast method ~310 (scipy.sparse). Summed over primitives: an upper bound that
-# `tests/test_cook_memory.py` checks against the measured peak.
-PLAN_VERTEX_BYTES = 150
+# tables and the file) above the interpreter's, from declared counts. Fitted on tori of 10^6 to
+# 4x10^6 triangles (and 16x10^6 with MikkTSpace), indexed (a vertex per 2 triangles), as a
+# triangle soup (3 vertices per triangle) and without normals, each term rounded up by 30% or
+# more (the file's bytes are charged on their own): ~60 bytes per kept vertex; MikkTSpace over
+# source normals ~30 per corner, the fast method ~300; unwelded corners with flat normals ~150
+# more. Summed over primitives: an upper bound that `tests/test_cook_memory.py` checks against
+# the measured peak.
+PLAN_VERTEX_BYTES = 120
 TRIANGLE_BYTES = 150
 CORNER_BYTES = 180
-TANGENT_CORNER_BYTES = {"mikktspace": 40, "fast": 180}
-"""Bytes per corner over `CORNER_BYTES` that generating tangents adds, by method."""
+"""A corner of an unwelded cook whose corners carry their own normals (flat normals)."""
+SHARED_NORMAL_CORNER_BYTES = 8
+"""A corner of the corner path over source normals: its key and index (`cooker.vertices`)."""
+TANGENT_CORNER_BYTES = {"mikktspace": 40, "fast": 340}
+"""Bytes per corner over the corner's own that generating tangents adds, by method."""
 VERTEX_BYTES = 300
 """A posed vertex and its share of triangles (`cooker.morph` charges each morph pose this)."""
 PRIMITIVE_BYTES = 4096  # records, stats and array headers of a primitive of any size
@@ -190,7 +194,8 @@ def plan_bytes(reader: AccessorReader, m: int, p: int, prim: Any, materials: lis
         corners = 3 * triangles
         tangent = max(TANGENT_CORNER_BYTES.values()) if tangent_method is None else \
             TANGENT_CORNER_BYTES[tangent_method]
-        return cost + corners * (CORNER_BYTES + (tangent if needs_tangents else 0))
+        own = CORNER_BYTES if attrs.get("NORMAL") is None else SHARED_NORMAL_CORNER_BYTES
+        return cost + corners * (own + (tangent if needs_tangents else 0))
     return cost + TRIANGLE_BYTES * triangles
 
 

@@ -22,13 +22,14 @@ from cooker.scene_graph import traverse
 from tests.support.gltf import GltfBuilder
 from tests.support.peak_memory import cook_measured
 
-TANGENT_FACTOR = 5
-"""Peak above the fixed allowance, in multiples of the output, of a cook generating MikkTSpace
-tangents, at 1M triangles: ~4.4x (6.5x while the tangent stage read per-corner copies of the
-positions, normals and uvs, and the corners' grouping key held the source vertex's id in a
-column of its own; ~27x before the cook stopped building a 56-byte record per corner and
-copying the geometry four times on the way to the file)."""
 TARGET_FACTOR = 4
+TANGENT_FACTOR = TARGET_FACTOR
+"""Peak above the fixed allowance, in multiples of the output, of a cook generating MikkTSpace
+tangents, at 1M triangles: ~4.1x, 3.7x at 4M and 16M (4.4x while the corners stayed int64 and
+MikkTSpace and the tangent stage each widened a copy of them; 6.5x while the tangent stage
+read per-corner copies of the positions, normals and uvs, and the corners' grouping key held
+the source vertex's id in a column of its own; ~27x before the cook stopped building a 56-byte
+record per corner and copying the geometry four times on the way to the file)."""
 NO_TANGENT_FACTOR = 5
 """The same for a cook that generates no tangent, at 1M triangles: ~4.6x (7.8x while the asset's
 bytes and every decoded accessor were held to the end of the cook)."""
@@ -135,6 +136,27 @@ def test_default_memory_budget_admits_a_4m_triangle_tangent_cook(tmp_path: Path)
     the default 4 GiB."""
     src = write_torus_glb(tmp_path / "torus.glb", mirrored_torus(4_000_000))
     assert _estimate(src, "always") <= Limits().max_memory
+
+
+def test_default_memory_budget_admits_a_16m_triangle_tangent_cook(tmp_path: Path) -> None:
+    """The 16M-triangle torus's declared counts (accessors without data: nothing to write or
+    decode) plus its 448 MB of buffers, which a real file charges once: measured ~2.4 GiB
+    resident for a 611 MiB file; the estimate came to 11 GiB while it charged 220 bytes a
+    corner over source normals."""
+    vertices, triangles = 8_000_000, 16_000_000
+    acc = [{"componentType": 5126, "count": vertices, "type": t} for t in ("VEC3", "VEC3", "VEC2")]
+    acc[0].update(min=[0.0] * 3, max=[0.0] * 3)
+    acc.append({"componentType": 5125, "count": 3 * triangles, "type": "SCALAR"})
+    g = GltfBuilder()
+    g.doc.update(accessors=acc, images=[{"uri": "n.png"}], textures=[{"source": 0}],
+                 materials=[{"normalTexture": {"index": 0}}],
+                 meshes=[{"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1,
+                                                         "TEXCOORD_0": 2},
+                                          "indices": 3, "material": 0}]}])
+    g.node(mesh=0)
+    buffers = vertices * 32 + triangles * 12
+    assert _estimate(g.write(tmp_path / "counts.gltf"), "always") + buffers <= \
+        Limits().max_memory
 
 
 def test_memory_probe_sees_the_peak_of_the_cook_process_not_its_own(tmp_path: Path) -> None:
