@@ -112,7 +112,7 @@ def _group_compiled(words: np.ndarray, dtype: np.dtype | None
         return None
     hashes = np.empty(n, dtype=np.uint64)
     ids = np.empty(n, dtype=np.int64)
-    distinct_at_most = kernels.row_hashes(words, hashes, ids)
+    distinct_at_most = kernels.row_hashes(words, kernels.mix_words(w), hashes, ids)
     # Load at most 1/2 whatever the data: one probe and one cache miss a row, mostly.
     table = np.zeros(1 << max(10, (2 * distinct_at_most - 1).bit_length()), dtype=np.uint64)
     first = np.empty(table.shape[0] // 2, dtype=np.int64)

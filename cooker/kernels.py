@@ -76,25 +76,18 @@ def _prefetch(typingctx: Any, array: Any, index: Any) -> Any:  # pragma: no cove
 
 
 @jit
-def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray
-               ) -> int:  # pragma: no cover - compiled
-    """64-bit hash of each row of (N, W) uint64 words: every word mixed on its own (the
-    multiplies are independent, so they overlap), summed, and the sum mixed again.
-
-    A direct-mapped table of recent hashes and their rows sets ``earlier[i]`` to an earlier
-    row with row i's hash, or -1 where none is recent: a mesh's repeated corners come close
-    together, and `group_hashes` gives such a row the earlier row's group without a probe.
-    Returns the count of -1s: at least the number of distinct hashes, so the grouping's
-    table can be sized once from it."""
-    n, w = words.shape
-    recent_hash = np.zeros(1 << _RECENT_BITS, np.uint64)
-    recent_row = np.full(1 << _RECENT_BITS, -1, np.int64)
-    rmask = np.uint64((1 << _RECENT_BITS) - 1)
-    misses = 0
-    for i in range(n):
+def _hash_words(words: np.ndarray, mix: tuple, out: np.ndarray
+                ) -> None:  # pragma: no cover - compiled
+    """`row_hashes`' hash of each row, into `out`. The width is the tuple's length, a
+    compile-time constant, and the words are read through the flat array: the word loop
+    unrolls and the row loop vectorizes (a row per SIMD lane), which neither a run-time width
+    nor 2-D indexing allows (measured: 3x slower)."""
+    w = len(mix)
+    flat = words.reshape(-1)
+    for i in range(out.shape[0]):
         acc = np.uint64(w)
         for k in range(w):
-            x = words[i, k] + _MIX_WORDS[k & 7]
+            x = flat[i * w + k] + mix[k]
             x ^= x >> _S32
             x *= _M1
             acc += x ^ (x >> _S29)
@@ -102,13 +95,40 @@ def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray
         acc *= _M2
         acc ^= acc >> _S29
         out[i] = acc
-        r = np.int64(acc & rmask)
-        j = recent_row[r] if recent_hash[r] == acc else -1  # a select: hits come at random
+
+
+@jit
+def row_hashes(words: np.ndarray, mix: tuple, out: np.ndarray, earlier: np.ndarray
+               ) -> int:  # pragma: no cover - compiled
+    """64-bit hash of each row of C-contiguous (N, W) uint64 words, ``W == len(mix)``
+    (`mix_words`): every word plus its constant mixed on its own (the multiplies are
+    independent, so they overlap), summed, and the sum mixed again (`_hash_words`).
+
+    A direct-mapped table of recent hashes and their rows then sets ``earlier[i]`` to an
+    earlier row with row i's hash, or -1 where none is recent: a mesh's repeated corners come
+    close together, and `group_hashes` gives such a row the earlier row's group without a
+    probe. Returns the count of -1s: at least the number of distinct hashes, so the
+    grouping's table can be sized once from it. Two loops rather than one: the hash loop
+    vectorizes only on its own, and the second reads the hashes back at a few ms per 3M."""
+    _hash_words(words, mix, out)
+    recent_hash = np.zeros(1 << _RECENT_BITS, np.uint64)
+    recent_row = np.full(1 << _RECENT_BITS, -1, np.int64)
+    rmask = np.uint64((1 << _RECENT_BITS) - 1)
+    misses = 0
+    for i in range(out.shape[0]):
+        h = out[i]
+        r = np.int64(h & rmask)
+        j = recent_row[r] if recent_hash[r] == h else -1  # a select: hits come at random
         earlier[i] = j
         misses += j < 0
-        recent_hash[r] = acc
+        recent_hash[r] = h
         recent_row[r] = i
     return misses
+
+
+def mix_words(width: int) -> tuple:
+    """`row_hashes`' per-word constants for rows of `width` words (its tuple argument)."""
+    return tuple(_MIX_WORDS[k & 7] for k in range(width))
 
 
 @jit

@@ -66,7 +66,7 @@ def test_group_rows_equals_the_sort_on_duplicated_rows(path: str, seed: int, n: 
 def _one_hash_for_all(earlier_of: Callable[[int], np.ndarray]) -> Callable[..., int]:
     """A stand-in for `kernels.row_hashes` giving every row hash 7 and, as each row's recent
     row of that hash, ``earlier_of(N)``."""
-    def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray) -> int:
+    def row_hashes(words: np.ndarray, mix: tuple, out: np.ndarray, earlier: np.ndarray) -> int:
         out.fill(7)
         earlier[:] = earlier_of(len(earlier))
         return 1
@@ -92,7 +92,7 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     a = np.arange(1, 8, dtype=np.uint64)
     rows = np.stack([a, _colliding_row(a)] * 40)
     hashes, earlier = np.empty(len(rows), np.uint64), np.empty(len(rows), np.int64)
-    kernels.row_hashes(rows, hashes, earlier)
+    kernels.row_hashes(rows, kernels.mix_words(rows.shape[1]), hashes, earlier)
     assert hashes[0] == hashes[1] and not np.array_equal(rows[0], rows[1])
     assert earlier[1] == 0  # the shortcut points at a different row: the proof must catch it
     got = gr.group_rows(rows)
@@ -137,6 +137,27 @@ def _word_unmix(y: int, k: int) -> int:
     x = (x * pow(int(kernels._M1), -1, 1 << 64)) & _MASK
     x ^= x >> 32
     return (x - int(kernels._MIX_WORDS[k])) & _MASK
+
+
+def test_row_hash_is_the_sum_of_the_word_terms_at_every_width() -> None:
+    """The hash loop is compiled once per width (the word loop unrolled, rows in SIMD lanes):
+    at every width, including past the eight word constants, each row's hash is the mixed
+    sum of its words' terms, and the recent-row links point at earlier rows of that hash."""
+    rng = np.random.default_rng(5)
+    for w in (1, 2, 3, 7, 8, 9, 13):
+        rows = rng.integers(0, 1 << 63, (203, w), dtype=np.uint64)
+        rows[100:] = rows[rng.integers(0, 100, 103)]  # repeats: recent rows to find
+        hashes, earlier = np.empty(len(rows), np.uint64), np.empty(len(rows), np.int64)
+        misses = kernels.row_hashes(rows, kernels.mix_words(w), hashes, earlier)
+        for i, row in enumerate(rows.tolist()):
+            acc = (w + sum(_word_mix(x, k & 7) for k, x in enumerate(row))) & _MASK
+            acc ^= acc >> 32
+            acc = (acc * int(kernels._M2)) & _MASK
+            assert int(hashes[i]) == acc ^ (acc >> 29)
+        linked = earlier >= 0
+        assert misses == np.count_nonzero(~linked) and np.count_nonzero(linked) >= 50
+        assert (earlier[linked] < np.flatnonzero(linked)).all()
+        assert (hashes[earlier[linked]] == hashes[linked]).all()
 
 
 def _colliding_row(row: np.ndarray) -> np.ndarray:
