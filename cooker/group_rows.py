@@ -122,7 +122,7 @@ def _group_compiled(words: np.ndarray, dtype: np.dtype | None
         return None
     first = first[:groups].copy()
     distinct = np.empty((groups if dtype is not None else 0, w), dtype=np.uint64)
-    if not kernels.rows_match(words, first, ids, distinct):
+    if not kernels.rows_match(words, kernels.row_width(w), first, ids, distinct):
         return None
     if dtype is None:
         return first, ids, distinct

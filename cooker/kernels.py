@@ -188,27 +188,42 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
 
 
 @jit
-def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray, distinct: np.ndarray
-               ) -> bool:  # pragma: no cover - compiled
-    """True iff every row's words equal those of its group's first row. A row that is its
+def rows_match(words: np.ndarray, width: tuple, first: np.ndarray, ids: np.ndarray,
+               distinct: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """True iff every row's words equal those of its group's first row, for C-contiguous
+    (N, W) words, ``W == len(width)`` (`row_width`: unrolled word loops). A row that is its
     group's first has nothing to compare (most rows, where few repeat); it is copied to
     ``distinct[group]`` instead where `distinct` has rows (G, W), so a caller that wants the
     distinct rows gets them from this pass over the words rather than from a gather of
-    scattered rows. Pass a (0, W) `distinct` to copy nothing."""
-    n, w = words.shape
+    scattered rows. Pass a (0, W) `distinct` to copy nothing.
+
+    The first differing row returns at once: besides ending a collision's pass early, the
+    early exit keeps LLVM from turning the compare into a vector loop of gathers of both
+    rows (measured 4x slower than this scalar loop)."""
+    w = len(width)
+    flat = words.reshape(-1)
+    out = distinct.reshape(-1)
     copy = distinct.shape[0] > 0
-    differ = np.uint64(0)
-    for i in range(n):
+    for i in range(ids.shape[0]):
         g = ids[i]
         r = first[g]
         if r == i:
             if copy:
                 for k in range(w):
-                    distinct[g, k] = words[i, k]
+                    out[g * w + k] = flat[i * w + k]
             continue
+        differ = np.uint64(0)
         for k in range(w):
-            differ |= words[i, k] ^ words[r, k]
-    return differ == 0
+            differ |= flat[i * w + k] ^ flat[r * w + k]
+        if differ != 0:
+            return False
+    return True
+
+
+def row_width(width: int) -> tuple:
+    """A tuple of `width` zeros: a kernel's row width as a compile-time constant (its length),
+    so the word loops unroll. Each width compiles once."""
+    return (0,) * width
 
 
 # --------------------------------------------------------------------------- weld
@@ -249,20 +264,22 @@ def first_use(ids: np.ndarray, triangles: np.ndarray, drop_collapsed: bool, rema
 
 
 @jit
-def gather_rows(words: np.ndarray, index: np.ndarray, out: np.ndarray
+def gather_rows(words: np.ndarray, width: tuple, index: np.ndarray, out: np.ndarray
                 ) -> None:  # pragma: no cover - compiled
-    """``out[j] = words[index[j]]`` for (N, W) uint64 rows, each source row prefetched
-    `_PREFETCH_AHEAD` rows before it is copied: a renumbering's index is a permutation, and
-    numpy's gather waits for one missing row at a time."""
-    w = words.shape[1]
+    """``out[j] = words[index[j]]`` for C-contiguous (N, W) uint64 rows, ``W == len(width)``
+    (`row_width`: the word loop unrolls, 2x faster than a run-time width), each source row
+    prefetched `_PREFETCH_AHEAD` rows before it is copied: a renumbering's index is a
+    permutation, and numpy's gather waits for one missing row at a time."""
+    w = len(width)
     flat = words.reshape(-1)
+    dst = out.reshape(-1)
     n = index.shape[0]
     for j in range(n):
         if j + _PREFETCH_AHEAD < n:
             _prefetch(flat, index[j + _PREFETCH_AHEAD] * w)
         r = index[j]
         for k in range(w):
-            out[j, k] = words[r, k]
+            dst[j * w + k] = flat[r * w + k]
 
 
 # --------------------------------------------------------------------------- Morton order

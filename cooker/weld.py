@@ -87,6 +87,7 @@ def take_rows(records: np.ndarray, index: np.ndarray) -> np.ndarray:
 
         out = np.empty(index.shape[0], records.dtype)
         kernels.gather_rows(records.view(np.uint64).reshape(-1, size // 8),
+                            kernels.row_width(size // 8),
                             np.ascontiguousarray(index, dtype=np.int64),
                             out.view(np.uint64).reshape(-1, size // 8))
         return out

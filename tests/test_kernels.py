@@ -115,7 +115,8 @@ def test_group_rows_exactness_never_rests_on_the_hash(monkeypatch) -> None:
     ids.fill(-1)
     spread = np.arange(len(v), dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
     assert kernels.group_hashes(spread, table, first, ids, 8 * len(v)) == -1
-    assert kernels.rows_match(words, np.arange(len(v)), np.arange(len(v)), words[:0])
+    assert kernels.rows_match(words, kernels.row_width(words.shape[1]), np.arange(len(v)),
+                              np.arange(len(v)), words[:0])
 
 
 _MASK = (1 << 64) - 1
