@@ -460,23 +460,34 @@ def morton_permutation(points: np.ndarray, lo: np.ndarray, scale: np.ndarray,
 # --------------------------------------------------------------------------- world boxes
 
 
+@intrinsic
+def _f32_bits(typingctx: Any, value: Any) -> Any:  # pragma: no cover - compiled
+    """A float32's bits as an int32 (LLVM's ``bitcast``: no instruction, no memory): the
+    outward step is integer arithmetic on the bits, and a store of the float followed by a
+    load of its bits through a uint32 view of the output made a round trip through memory."""
+    sig = types.int32(types.float32)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return sig, codegen
+
+
 @jit
-def _stepped(bits: np.uint32, step: bool, down: bool) -> np.uint32:  # pragma: no cover
-    """A float32's bits moved one ulp toward -inf (`down`) or +inf where `step`, as
-    ``nextafter``, in integer arithmetic alone: half the values step, at random, and a branch
-    would mispredict. Toward -inf a negative float's bits grow and a positive one's shrink;
-    +0 (or -0 upward) goes to the smallest subnormal of the other sign."""
-    s = np.uint64(step)
-    b = np.uint64(bits)
-    sign = b >> np.uint64(31)
-    if down:
-        moved = b + s * (sign * np.uint64(2) - np.uint64(1))
-        special = np.uint64(0x80000001)
-    else:
-        moved = b + s * (np.uint64(1) - sign * np.uint64(2))
-        special = np.uint64(1)
-    zero = s & np.uint64((b & np.uint64(0x7FFFFFFF)) == 0)
-    return np.uint32((moved + zero * (special - moved)) & np.uint64(0xFFFFFFFF))
+def _outward(value: np.float32, down: bool, inward: bool) -> np.uint32:  # pragma: no cover
+    """The bits of float32 `value`, moved one ulp toward -inf (`down`) or +inf where it
+    rounded `inward`, as ``nextafter``: a negative float's bits grow toward -inf and shrink
+    toward +inf, a positive one's the other way (a select on the sign, not a branch: half
+    the values step, at random). -0 stepping down becomes the smallest negative subnormal and
+    +0 stepping up the smallest positive one, as `nextafter` does; +0 never steps down nor -0
+    up (where the sign rule alone would be wrong), because `value` is the float64 bound
+    rounded to nearest, which keeps its sign: +0 comes from a bound >= 0, so it is not above
+    it, and -0 from one <= 0. Infinities step to the largest finite float; NaN never rounds
+    inward (its compares are false)."""
+    b = _f32_bits(value)
+    s = np.int32(inward)
+    grow = np.int32(b < 0) if down else np.int32(b >= 0)
+    return np.uint32(b + (s if grow else -s))
 
 
 @jit
@@ -487,7 +498,7 @@ def world_boxes(lo: np.ndarray, hi: np.ndarray, m: np.ndarray, out_lo: np.ndarra
     3-term contraction in two accumulators (even and odd terms) onto a zeroed output,
     ``((0 + a0 b0) + a2 b2) + a1 b1``, bit for bit (signed zeros included; the test pins
     it). `out_lo`/`out_hi` are C-contiguous (N, 3) float32; a float32 that rounded inward
-    steps one ulp outward on its bits (`_stepped`)."""
+    steps one ulp outward on its bits (`_outward`), and each is stored once, as its bits."""
     lo_bits = out_lo.view(np.uint32)
     hi_bits = out_hi.view(np.uint32)
     n = lo.shape[0]
@@ -509,9 +520,5 @@ def world_boxes(lo: np.ndarray, hi: np.ndarray, m: np.ndarray, out_lo: np.ndarra
             e_hi = wc + we
             f_lo = np.float32(e_lo)
             f_hi = np.float32(e_hi)
-            out_lo[i, r] = f_lo
-            out_hi[i, r] = f_hi
-            # Toward -inf: a negative float's bits grow, a positive one's shrink (+0 is the
-            # exception: it goes to the smallest negative subnormal); toward +inf mirrored.
-            lo_bits[i, r] = _stepped(lo_bits[i, r], np.float64(f_lo) > e_lo, True)
-            hi_bits[i, r] = _stepped(hi_bits[i, r], np.float64(f_hi) < e_hi, False)
+            lo_bits[i, r] = _outward(f_lo, True, np.float64(f_lo) > e_lo)
+            hi_bits[i, r] = _outward(f_hi, False, np.float64(f_hi) < e_hi)
