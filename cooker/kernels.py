@@ -76,25 +76,18 @@ def _prefetch(typingctx: Any, array: Any, index: Any) -> Any:  # pragma: no cove
 
 
 @jit
-def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray
-               ) -> int:  # pragma: no cover - compiled
-    """64-bit hash of each row of (N, W) uint64 words: every word mixed on its own (the
-    multiplies are independent, so they overlap), summed, and the sum mixed again.
-
-    A direct-mapped table of recent hashes and their rows sets ``earlier[i]`` to an earlier
-    row with row i's hash, or -1 where none is recent: a mesh's repeated corners come close
-    together, and `group_hashes` gives such a row the earlier row's group without a probe.
-    Returns the count of -1s: at least the number of distinct hashes, so the grouping's
-    table can be sized once from it."""
-    n, w = words.shape
-    recent_hash = np.zeros(1 << _RECENT_BITS, np.uint64)
-    recent_row = np.full(1 << _RECENT_BITS, -1, np.int64)
-    rmask = np.uint64((1 << _RECENT_BITS) - 1)
-    misses = 0
-    for i in range(n):
+def _hash_words(words: np.ndarray, mix: tuple, out: np.ndarray
+                ) -> None:  # pragma: no cover - compiled
+    """`row_hashes`' hash of each row, into `out`. The width is the tuple's length, a
+    compile-time constant, and the words are read through the flat array: the word loop
+    unrolls and the row loop vectorizes (a row per SIMD lane), which neither a run-time width
+    nor 2-D indexing allows (measured: 3x slower)."""
+    w = len(mix)
+    flat = words.reshape(-1)
+    for i in range(out.shape[0]):
         acc = np.uint64(w)
         for k in range(w):
-            x = words[i, k] + _MIX_WORDS[k & 7]
+            x = flat[i * w + k] + mix[k]
             x ^= x >> _S32
             x *= _M1
             acc += x ^ (x >> _S29)
@@ -102,13 +95,40 @@ def row_hashes(words: np.ndarray, out: np.ndarray, earlier: np.ndarray
         acc *= _M2
         acc ^= acc >> _S29
         out[i] = acc
-        r = np.int64(acc & rmask)
-        j = recent_row[r] if recent_hash[r] == acc else -1  # a select: hits come at random
+
+
+@jit
+def row_hashes(words: np.ndarray, mix: tuple, out: np.ndarray, earlier: np.ndarray
+               ) -> int:  # pragma: no cover - compiled
+    """64-bit hash of each row of C-contiguous (N, W) uint64 words, ``W == len(mix)``
+    (`mix_words`): every word plus its constant mixed on its own (the multiplies are
+    independent, so they overlap), summed, and the sum mixed again (`_hash_words`).
+
+    A direct-mapped table of recent hashes and their rows then sets ``earlier[i]`` to an
+    earlier row with row i's hash, or -1 where none is recent: a mesh's repeated corners come
+    close together, and `group_hashes` gives such a row the earlier row's group without a
+    probe. Returns the count of -1s: at least the number of distinct hashes, so the
+    grouping's table can be sized once from it. Two loops rather than one: the hash loop
+    vectorizes only on its own, and the second reads the hashes back at a few ms per 3M."""
+    _hash_words(words, mix, out)
+    recent_hash = np.zeros(1 << _RECENT_BITS, np.uint64)
+    recent_row = np.full(1 << _RECENT_BITS, -1, np.int64)
+    rmask = np.uint64((1 << _RECENT_BITS) - 1)
+    misses = 0
+    for i in range(out.shape[0]):
+        h = out[i]
+        r = np.int64(h & rmask)
+        j = recent_row[r] if recent_hash[r] == h else -1  # a select: hits come at random
         earlier[i] = j
         misses += j < 0
-        recent_hash[r] = acc
+        recent_hash[r] = h
         recent_row[r] = i
     return misses
+
+
+def mix_words(width: int) -> tuple:
+    """`row_hashes`' per-word constants for rows of `width` words (its tuple argument)."""
+    return tuple(_MIX_WORDS[k & 7] for k in range(width))
 
 
 @jit
@@ -168,27 +188,42 @@ def group_hashes(hashes: np.ndarray, table: np.ndarray, first: np.ndarray, ids: 
 
 
 @jit
-def rows_match(words: np.ndarray, first: np.ndarray, ids: np.ndarray, distinct: np.ndarray
-               ) -> bool:  # pragma: no cover - compiled
-    """True iff every row's words equal those of its group's first row. A row that is its
+def rows_match(words: np.ndarray, width: tuple, first: np.ndarray, ids: np.ndarray,
+               distinct: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """True iff every row's words equal those of its group's first row, for C-contiguous
+    (N, W) words, ``W == len(width)`` (`row_width`: unrolled word loops). A row that is its
     group's first has nothing to compare (most rows, where few repeat); it is copied to
     ``distinct[group]`` instead where `distinct` has rows (G, W), so a caller that wants the
     distinct rows gets them from this pass over the words rather than from a gather of
-    scattered rows. Pass a (0, W) `distinct` to copy nothing."""
-    n, w = words.shape
+    scattered rows. Pass a (0, W) `distinct` to copy nothing.
+
+    The first differing row returns at once: besides ending a collision's pass early, the
+    early exit keeps LLVM from turning the compare into a vector loop of gathers of both
+    rows (measured 4x slower than this scalar loop)."""
+    w = len(width)
+    flat = words.reshape(-1)
+    out = distinct.reshape(-1)
     copy = distinct.shape[0] > 0
-    differ = np.uint64(0)
-    for i in range(n):
+    for i in range(ids.shape[0]):
         g = ids[i]
         r = first[g]
         if r == i:
             if copy:
                 for k in range(w):
-                    distinct[g, k] = words[i, k]
+                    out[g * w + k] = flat[i * w + k]
             continue
+        differ = np.uint64(0)
         for k in range(w):
-            differ |= words[i, k] ^ words[r, k]
-    return differ == 0
+            differ |= flat[i * w + k] ^ flat[r * w + k]
+        if differ != 0:
+            return False
+    return True
+
+
+def row_width(width: int) -> tuple:
+    """A tuple of `width` zeros: a kernel's row width as a compile-time constant (its length),
+    so the word loops unroll. Each width compiles once."""
+    return (0,) * width
 
 
 # --------------------------------------------------------------------------- weld
@@ -229,20 +264,22 @@ def first_use(ids: np.ndarray, triangles: np.ndarray, drop_collapsed: bool, rema
 
 
 @jit
-def gather_rows(words: np.ndarray, index: np.ndarray, out: np.ndarray
+def gather_rows(words: np.ndarray, width: tuple, index: np.ndarray, out: np.ndarray
                 ) -> None:  # pragma: no cover - compiled
-    """``out[j] = words[index[j]]`` for (N, W) uint64 rows, each source row prefetched
-    `_PREFETCH_AHEAD` rows before it is copied: a renumbering's index is a permutation, and
-    numpy's gather waits for one missing row at a time."""
-    w = words.shape[1]
+    """``out[j] = words[index[j]]`` for C-contiguous (N, W) uint64 rows, ``W == len(width)``
+    (`row_width`: the word loop unrolls, 2x faster than a run-time width), each source row
+    prefetched `_PREFETCH_AHEAD` rows before it is copied: a renumbering's index is a
+    permutation, and numpy's gather waits for one missing row at a time."""
+    w = len(width)
     flat = words.reshape(-1)
+    dst = out.reshape(-1)
     n = index.shape[0]
     for j in range(n):
         if j + _PREFETCH_AHEAD < n:
             _prefetch(flat, index[j + _PREFETCH_AHEAD] * w)
         r = index[j]
         for k in range(w):
-            out[j, k] = words[r, k]
+            dst[j * w + k] = flat[r * w + k]
 
 
 # --------------------------------------------------------------------------- Morton order
@@ -423,23 +460,34 @@ def morton_permutation(points: np.ndarray, lo: np.ndarray, scale: np.ndarray,
 # --------------------------------------------------------------------------- world boxes
 
 
+@intrinsic
+def _f32_bits(typingctx: Any, value: Any) -> Any:  # pragma: no cover - compiled
+    """A float32's bits as an int32 (LLVM's ``bitcast``: no instruction, no memory): the
+    outward step is integer arithmetic on the bits, and a store of the float followed by a
+    load of its bits through a uint32 view of the output made a round trip through memory."""
+    sig = types.int32(types.float32)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return sig, codegen
+
+
 @jit
-def _stepped(bits: np.uint32, step: bool, down: bool) -> np.uint32:  # pragma: no cover
-    """A float32's bits moved one ulp toward -inf (`down`) or +inf where `step`, as
-    ``nextafter``, in integer arithmetic alone: half the values step, at random, and a branch
-    would mispredict. Toward -inf a negative float's bits grow and a positive one's shrink;
-    +0 (or -0 upward) goes to the smallest subnormal of the other sign."""
-    s = np.uint64(step)
-    b = np.uint64(bits)
-    sign = b >> np.uint64(31)
-    if down:
-        moved = b + s * (sign * np.uint64(2) - np.uint64(1))
-        special = np.uint64(0x80000001)
-    else:
-        moved = b + s * (np.uint64(1) - sign * np.uint64(2))
-        special = np.uint64(1)
-    zero = s & np.uint64((b & np.uint64(0x7FFFFFFF)) == 0)
-    return np.uint32((moved + zero * (special - moved)) & np.uint64(0xFFFFFFFF))
+def _outward(value: np.float32, down: bool, inward: bool) -> np.uint32:  # pragma: no cover
+    """The bits of float32 `value`, moved one ulp toward -inf (`down`) or +inf where it
+    rounded `inward`, as ``nextafter``: a negative float's bits grow toward -inf and shrink
+    toward +inf, a positive one's the other way (a select on the sign, not a branch: half
+    the values step, at random). -0 stepping down becomes the smallest negative subnormal and
+    +0 stepping up the smallest positive one, as `nextafter` does; +0 never steps down nor -0
+    up (where the sign rule alone would be wrong), because `value` is the float64 bound
+    rounded to nearest, which keeps its sign: +0 comes from a bound >= 0, so it is not above
+    it, and -0 from one <= 0. Infinities step to the largest finite float; NaN never rounds
+    inward (its compares are false)."""
+    b = _f32_bits(value)
+    s = np.int32(inward)
+    grow = np.int32(b < 0) if down else np.int32(b >= 0)
+    return np.uint32(b + (s if grow else -s))
 
 
 @jit
@@ -450,7 +498,7 @@ def world_boxes(lo: np.ndarray, hi: np.ndarray, m: np.ndarray, out_lo: np.ndarra
     3-term contraction in two accumulators (even and odd terms) onto a zeroed output,
     ``((0 + a0 b0) + a2 b2) + a1 b1``, bit for bit (signed zeros included; the test pins
     it). `out_lo`/`out_hi` are C-contiguous (N, 3) float32; a float32 that rounded inward
-    steps one ulp outward on its bits (`_stepped`)."""
+    steps one ulp outward on its bits (`_outward`), and each is stored once, as its bits."""
     lo_bits = out_lo.view(np.uint32)
     hi_bits = out_hi.view(np.uint32)
     n = lo.shape[0]
@@ -472,9 +520,5 @@ def world_boxes(lo: np.ndarray, hi: np.ndarray, m: np.ndarray, out_lo: np.ndarra
             e_hi = wc + we
             f_lo = np.float32(e_lo)
             f_hi = np.float32(e_hi)
-            out_lo[i, r] = f_lo
-            out_hi[i, r] = f_hi
-            # Toward -inf: a negative float's bits grow, a positive one's shrink (+0 is the
-            # exception: it goes to the smallest negative subnormal); toward +inf mirrored.
-            lo_bits[i, r] = _stepped(lo_bits[i, r], np.float64(f_lo) > e_lo, True)
-            hi_bits[i, r] = _stepped(hi_bits[i, r], np.float64(f_hi) < e_hi, False)
+            lo_bits[i, r] = _outward(f_lo, True, np.float64(f_lo) > e_lo)
+            hi_bits[i, r] = _outward(f_hi, False, np.float64(f_hi) < e_hi)
