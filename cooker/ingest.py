@@ -33,17 +33,17 @@ ATTRIBUTE_WIDTHS = {"POSITION": 3, "NORMAL": 3, "TANGENT": 4, "TEXCOORD_0": 2, "
 # tables and the file) above the interpreter's, from declared counts. Fitted on tori of 10^6 to
 # 4x10^6 triangles (and 16x10^6 with MikkTSpace), indexed (a vertex per 2 triangles), as a
 # triangle soup (3 vertices per triangle) and without normals, each term rounded up by 30% or
-# more (the file's bytes are charged on their own): ~60 bytes per kept vertex; MikkTSpace over
-# source normals ~30 per corner, the fast method ~300; unwelded corners with flat normals ~150
-# more. Summed over primitives: an upper bound that `tests/test_cook_memory.py` checks against
-# the measured peak.
+# more (the file's bytes are charged on their own): ~60 bytes per kept vertex; either tangent
+# method over source normals ~30 per corner; unwelded corners with flat normals ~150 more.
+# Summed over primitives: an upper bound that `tests/test_cook_memory.py` checks against the
+# measured peak.
 PLAN_VERTEX_BYTES = 120
 TRIANGLE_BYTES = 150
 CORNER_BYTES = 180
 """A corner of an unwelded cook whose corners carry their own normals (flat normals)."""
 SHARED_NORMAL_CORNER_BYTES = 8
 """A corner of the corner path over source normals: its key and index (`cooker.vertices`)."""
-TANGENT_CORNER_BYTES = {"mikktspace": 40, "fast": 340}
+TANGENT_CORNER_BYTES = {"mikktspace": 40, "fast": 40}
 """Bytes per corner over the corner's own that generating tangents adds, by method."""
 VERTEX_BYTES = 300
 """A posed vertex and its share of triangles (`cooker.morph` charges each morph pose this)."""

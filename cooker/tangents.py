@@ -25,13 +25,14 @@ output is the same bits.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from cooker import mikktspace
 from cooker.basis import frame
-from cooker.tangents_lengyel import lengyel_tangents
+from cooker.tangents_lengyel import lengyel_tangent_blocks
 from runtime.jit import jit
 
 METHODS = ("mikktspace", "fast")
@@ -87,25 +88,26 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray, method: str,
                      corners: np.ndarray | None, normal_corners: np.ndarray | None
                      ) -> tuple[np.ndarray, TangentStats]:
     normal_rows = corners if normal_corners is None else normal_corners
-    if method == "fast" and normal_rows is not None:  # it reads rows per corner: gathered
-        if corners is not None:
-            p, uv = p[corners], uv[corners]
-        n, corners, normal_corners, normal_rows = n[normal_rows], None, None, None
     if method == "mikktspace":
         r = mikktspace.generate(p, n, uv, corners=corners, normal_corners=normal_corners)
-        xyz, negative, ok = r.tangent, r.orient, r.valid  # glTF's w is the negated raw sign
+        c = r.tangent.shape[0]
+        # glTF's w is the negated raw sign
+        blocks: Iterable[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = [
+            (0, c, r.tangent, r.orient, r.valid)]
         extra = dict(degenerate_triangles=r.degenerate_triangles,
                      zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
                      ordered_groups=r.ordered_groups, split_corners=r.split_corners)
     elif method == "fast":
-        xyz, w, ok, n_vertices = lengyel_tangents(p, n, uv)
-        negative = w < 0.0
+        rows = corners if corners is not None else normal_corners
+        c = np.asarray(p).reshape(-1, 3).shape[0] if rows is None else np.asarray(rows).size
+        # A block at a time into `out`: the float64 tangents are never whole-mesh.
+        lengyel, n_vertices = lengyel_tangent_blocks(p, n, uv, corners, normal_corners)
+        blocks = ((lo, hi, xyz, w < 0.0, ok) for lo, hi, xyz, w, ok in lengyel)
         extra = dict(degenerate_triangles=0, zero_uv_area_triangles=0, groups=n_vertices,
                      ordered_groups=0, split_corners=0)
     else:
         raise ValueError(f"unknown tangent method {method!r}; expected one of {METHODS}")
 
-    c = xyz.shape[0]
     # The caller's index dtype where it is an integer one (int32 corners are half the bytes,
     # and a widened copy would sit under `out`, this stage's peak).
     ni = (np.arange(c, dtype=np.int64) if normal_rows is None
@@ -113,7 +115,9 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray, method: str,
     if ni.dtype.kind not in "iu":
         ni = ni.astype(np.int64)
     out = np.empty((c, 4), dtype=np.float32)
-    fallback = _finish(xyz, negative, ok, n, ni, out)
+    fallback = 0
+    for lo, hi, xyz, negative, ok in blocks:
+        fallback += _finish(xyz, negative, ok, n, ni[lo:hi], out[lo:hi])
     stats = TangentStats(method=method, corners=c, fallback_corners=int(fallback), **extra)
     return out, stats
 

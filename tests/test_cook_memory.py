@@ -39,30 +39,35 @@ primitive's arrays go as it is cooked (4.2x while every decoded primitive, its a
 the asset's bytes were held to the end)."""
 NOISE_BYTES = 24 << 20
 """Allocator and page-granularity slack between two processes doing the same imports."""
+OPTIONS = {"always": ("always", "mikktspace"), "never": ("never", "mikktspace"),
+           "fast": ("always", "fast")}
+"""A measured cook's name: its --tangents and --tangent-method."""
 
 
 @pytest.fixture(scope="module")
 def fixed_allowance(tmp_path_factory: pytest.TempPathFactory) -> dict[str, int]:
-    """Peak of a 10k-triangle cook per tangent option: every library the big cook loads (the
-    tangent methods bring numba's kernels and scipy)."""
+    """Peak of a 10k-triangle cook per `OPTIONS` entry: every library the big cook loads (the
+    tangent methods bring numba's kernels)."""
     folder = tmp_path_factory.mktemp("small")
     src = write_torus_glb(folder / "small.glb", mirrored_torus(10_000))
     out = {}
-    for tangents in ("always", "never"):
-        run, report = cook_measured(src, folder / "small.hscene", tangents)
+    for name, (tangents, method) in OPTIONS.items():
+        run, report = cook_measured(src, folder / "small.hscene", tangents, method=method)
         assert report["file_bytes"] < 1 << 20
-        out[tangents] = run.peak_bytes
+        out[name] = run.peak_bytes
     return out
 
 
-def _excess(tmp_path: Path, torus: tuple, tangents: str, allowance: dict[str, int]
+def _excess(tmp_path: Path, torus: tuple, name: str, allowance: dict[str, int]
             ) -> tuple[int, int, Path]:
-    """(peak above the fixed allowance, file bytes, source) of one measured cook."""
+    """(peak above the fixed allowance, file bytes, source) of one measured cook, `OPTIONS`
+    entry `name`."""
     src = write_torus_glb(tmp_path / "torus.glb", torus)
-    run, report = cook_measured(src, tmp_path / "torus.hscene", tangents)
+    tangents, method = OPTIONS[name]
+    run, report = cook_measured(src, tmp_path / "torus.hscene", tangents, method=method)
     out = report["file_bytes"]
     assert out == (tmp_path / "torus.hscene").stat().st_size
-    return run.peak_bytes - allowance[tangents], out, src
+    return run.peak_bytes - allowance[name], out, src
 
 
 def _assert_within(excess: int, out: int, factor: int) -> None:
@@ -77,6 +82,14 @@ def test_generated_tangent_cook_peaks_near_four_times_its_output(
     _assert_within(excess, out, TANGENT_FACTOR)
     assert fixed_allowance["always"] <= 256 << 20, (
         f"fixed allowance {fixed_allowance['always'] >> 20} MiB")
+
+
+def test_fast_method_tangent_cook_peaks_within_four_times_its_output(
+        tmp_path: Path, fixed_allowance: dict[str, int]) -> None:
+    """Measured ~3.3x at 1M triangles (~25x while the method gathered the corners' attributes
+    and held whole-mesh float64 copies of them and of its result)."""
+    excess, out, _ = _excess(tmp_path, mirrored_torus(1_000_000), "fast", fixed_allowance)
+    _assert_within(excess, out, TARGET_FACTOR)
 
 
 def test_cook_without_generated_tangents_peaks_near_four_times_its_output(
@@ -98,14 +111,14 @@ def test_cook_of_many_primitives_frees_each_one_when_it_is_cooked(
                    MANY_PRIMITIVES_FACTOR)
 
 
-def _estimate(source: Path, tangents: str) -> int:
+def _estimate(source: Path, tangents: str, method: str = "mikktspace") -> int:
     """What a default cook of `source` charges to `--max-memory` before decoding anything: the
     file, the JSON parse, the buffers, the placements and every primitive's planned cook."""
     doc = load(source, Limits(max_memory=1 << 50))
     reader = AccessorReader(doc)
     traverse(doc, reader, None)
     charge_plan(doc, reader, unweld_all=tangents == "always", tangents=tangents,
-                tangent_method="mikktspace")
+                tangent_method=method)
     assert doc.budget is not None
     return doc.budget.used
 
@@ -117,16 +130,17 @@ def _soup(torus: tuple) -> tuple:
     return pos[t], nrm[t], uv[t], np.arange(t.size, dtype=np.uint32).reshape(-1, 3)
 
 
-@pytest.mark.parametrize(("triangles", "shape", "tangents"), [
+@pytest.mark.parametrize(("triangles", "shape", "name"), [
     (200_000, "indexed", "always"), (200_000, "soup", "always"), (1_000_000, "indexed", "never"),
+    (200_000, "soup", "fast"),
 ])
 def test_memory_estimate_is_never_below_the_measured_peak(
         tmp_path: Path, fixed_allowance: dict[str, int], triangles: int, shape: str,
-        tangents: str) -> None:
+        name: str) -> None:
     torus = mirrored_torus(triangles)
-    excess, _, src = _excess(tmp_path, _soup(torus) if shape == "soup" else torus, tangents,
+    excess, _, src = _excess(tmp_path, _soup(torus) if shape == "soup" else torus, name,
                              fixed_allowance)
-    estimate = _estimate(src, tangents)
+    estimate = _estimate(src, *OPTIONS[name])
     assert estimate >= excess, f"estimate {estimate >> 20} MiB < measured {excess >> 20} MiB"
 
 

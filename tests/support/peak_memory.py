@@ -39,13 +39,14 @@ def stage(self, name):
     stages[name] = max(stages.get(name, 0), peak)
 
 cm._Timer.stage = stage
-source, output, tangents = sys.argv[1:4]
-options = cm.CookOptions(vertex=VertexOptions(tangents=tangents),
+source, output, tangents, method = sys.argv[1:5]
+options = cm.CookOptions(vertex=VertexOptions(tangents=tangents, tangent_method=method),
                          limits=Limits(max_memory=1 << 40))
 data, report = cm.cook(source, output, options)
 print(json.dumps({"file_bytes": len(data), "seconds": report.timings, "peak_bytes": stages}))
 """
-"""A cook of argv[1] to argv[2] with --tangents argv[3]: prints its per-stage seconds, the
+"""A cook of argv[1] to argv[2] with --tangents argv[3] and --tangent-method argv[4]: prints its
+per-stage seconds, the
 process's peak resident bytes at the end of each stage and the file's size, as JSON."""
 
 
@@ -70,10 +71,11 @@ def run_measured(cmd: Sequence[str], cwd: Path | None = None, timeout: float | N
 
 
 def cook_measured(source: Path, output: Path, tangents: str = "always",
-                  cwd: Path | None = None, timeout: float | None = None) -> tuple[ChildRun, dict]:
+                  cwd: Path | None = None, timeout: float | None = None,
+                  method: str = "mikktspace") -> tuple[ChildRun, dict]:
     """`COOK_PROBE` of `source` in a child: the run and the probe's JSON report."""
-    run = run_measured([sys.executable, "-c", COOK_PROBE, str(source), str(output), tangents],
-                       cwd=cwd, timeout=timeout)
+    run = run_measured([sys.executable, "-c", COOK_PROBE, str(source), str(output), tangents,
+                        method], cwd=cwd, timeout=timeout)
     if run.returncode != 0:
         raise RuntimeError(f"the measured cook failed: {run.stderr[-2000:]}")
     return run, json.loads(run.stdout.strip().splitlines()[-1])
