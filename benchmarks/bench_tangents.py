@@ -73,14 +73,18 @@ fs.writeFileSync(dir + '/time.json', JSON.stringify({ seconds: best }));
 
 
 def _npm_package(name: str, version: str) -> Path | None:
-    """build/bench/node/node_modules/<name>, installed there by npm if absent; None if it fails."""
+    """build/bench/node/node_modules/<name>, installed there by npm if absent; None if it fails.
+
+    Saved to that folder's package.json (exact version): an unsaved package is extraneous,
+    and npm removes it when it installs the next one, so each bench reinstalled its peer over
+    the previous bench's, and the report could not name their versions."""
     entry = NODE_DIR / "node_modules" / name
     if not entry.is_dir():
         if not (shutil.which("node") and shutil.which("npm")):
             return None
         NODE_DIR.mkdir(parents=True, exist_ok=True)
         try:
-            subprocess.run(["npm", "install", "--no-save", "--prefix", str(NODE_DIR),
+            subprocess.run(["npm", "install", "--save-exact", "--prefix", str(NODE_DIR),
                             f"{name}@{version}"], check=True, timeout=300, capture_output=True)
         except (subprocess.SubprocessError, OSError):
             return None
