@@ -58,8 +58,9 @@ CASES = {
     # no NORMAL: flat normals unweld to 3 corners per triangle
     "flat_normal_corners": (hostile.expanding_indices(4, 1 << 24, normals=False),
                             "/meshes/0/primitives/0"),
-    # a normal map without tangents: MikkTSpace temporaries per corner
-    "tangent_generation": (hostile.expanding_indices(4, 1 << 23, normal_texture=True),
+    # a normal map without tangents: MikkTSpace temporaries per corner (~50 bytes each over
+    # source normals: 2^25 corners declare 1.6 GB)
+    "tangent_generation": (hostile.expanding_indices(4, 1 << 25, normal_texture=True),
                            "/meshes/0/primitives/0"),
 }
 
