@@ -49,6 +49,8 @@ from tests.support.gltf import GltfBuilder
 from tests.support.paths import REPO_ROOT
 
 NODE_DIR = REPO_ROOT / "build" / "bench" / "node"
+SMALL_CASE_CORNERS = 1 << 18
+SMALL_CASE_REPEATS = 5
 PEER_VERSION = "1.1.1"
 COOK_PEERS = {"gltf-transform": ("@gltf-transform/cli", "4.5.1"), "gltfpack": ("gltfpack", "1.3.0")}
 
@@ -311,7 +313,10 @@ def run(out_dir: Path, quick: bool) -> dict:
     c_exe = mikktspace_c.build(out_dir / "mikktspace-c")
     rows = []
     for case in cases:
-        row = _case_row(case, peer, c_exe, reps)
+        # A corpus mesh takes ~10 ms: best of 3 of that is one scheduler hiccup from the
+        # truth on a shared machine, so small cases repeat more (same count for every side).
+        small = case["p"].shape[0] < SMALL_CASE_CORNERS
+        row = _case_row(case, peer, c_exe, reps * SMALL_CASE_REPEATS if small else reps)
         rows.append(row)
         print(f"  {row['case']}: kernel {row['kernel_seconds']:.3f} s, stage "
               f"{row['mikktspace']['seconds']:.3f} s"
