@@ -187,8 +187,8 @@ def _corner_vertices(src: SourcePrimitive, record: dict[str, object], stats: Ver
         decoded = None
 
     if generate:
-        # Imported when needed: the tangent methods load scipy.sparse (~0.4 s), which a cook
-        # that generates no tangent never pays for.
+        # Imported when needed: the tangent methods load numba and their compiled kernels
+        # (~0.5 s), which a cook that generates no tangent never pays for.
         from .tangents import corner_tangents_with_stats
 
         assert tangent_uv is not None
@@ -240,9 +240,9 @@ def _take_corners(src: SourcePrimitive) -> np.ndarray:
     """The primitive's corners, (3T,) int32 where every vertex index fits (int64 beyond), taken
     from `src`, whose `triangles` becomes None: the corner path consumes the primitive.
 
-    Why: the decoded triangles are int64, 24 bytes a triangle. The corner path's peak is the
-    corner grouping, under the tangents and the grouping's own arrays; the decoded triangles
-    alive there were 11% of a 4M-triangle cook's peak, and half of them is all it needs.
+    Why: the decoded triangles are int64, 24 bytes a triangle. The corner path's peaks (the
+    tangent stage's accumulation, the corner grouping) sat over them, where they were 11% of a
+    4M-triangle cook's peak; half of them is all it needs.
     """
     assert src.triangles is not None
     triangles, src.triangles = src.triangles, None
