@@ -7,8 +7,9 @@ share a welded vertex blend (they usually do not share one, since their uvs diff
 
 Input/output: unwelded corners, positions/normals (C, 3), uvs (C, 2) float32, C = 3T, or
 rows of source vertices read through per-corner indices.
-`lengyel_tangents` returns (tangent (C, 3) float64 unit or zero, w (C,) float64 in {-1, +1},
-valid (C,) bool, number of welded vertices). Sign convention glTF's: bitangent =
+`lengyel_tangent_blocks` returns the corners a block at a time, each as (lo, hi, tangent
+(hi - lo, 3) float64 unit or zero, w float64 in {-1, +1}, valid bool), with the number of welded
+vertices. Sign convention glTF's: bitangent =
 cross(normal, tangent) * w with glTF's top-left uv origin, which is the negated raw sign (as
 the oracle's).
 
@@ -17,7 +18,8 @@ vertex the sum of per-triangle tangents is made orthogonal to that vertex's norm
 normalized; a vertex whose sum vanishes is reported invalid (the caller substitutes a fallback).
 No loop per vertex, triangle or corner. Memory: the float64 work runs a block of triangles
 or corners at a time (`_BLOCK`); whole-mesh arrays are the per-triangle derivatives (48 bytes
-a triangle), the per-vertex sums and the outputs, never float64 copies of the inputs.
+a triangle), the per-vertex sums and the weld's ids, never float64 copies of the inputs or of
+the result.
 """
 
 from __future__ import annotations
@@ -33,32 +35,20 @@ _BLOCK = 1 << 16
 step is elementwise or reduces along a row, so the blocks give the whole-array bits."""
 
 
-def lengyel_tangents(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
-                     corners: np.ndarray | None = None,
-                     normal_corners: np.ndarray | None = None):
-    """Per-corner Lengyel tangents; see the module docstring for shapes and convention.
-
-    With `corners` (C,), positions and uvs are per source vertex and corner i reads row
-    corners[i] (normals row normal_corners[i], by default corners[i]): the same result as
-    the per-corner rows gathered, without their 32 bytes a corner.
-    """
-    blocks, nv = lengyel_tangent_blocks(positions, normals, uvs, corners, normal_corners)
-    parts = list(blocks)
-    if not parts:
-        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=bool), nv
-    return (np.concatenate([b[2] for b in parts]), np.concatenate([b[3] for b in parts]),
-            np.concatenate([b[4] for b in parts]), nv)
-
-
 def lengyel_tangent_blocks(positions: np.ndarray, normals: np.ndarray, uvs: np.ndarray,
                            corners: np.ndarray | None = None,
                            normal_corners: np.ndarray | None = None
                            ) -> tuple[Iterator[tuple[int, int, np.ndarray, np.ndarray,
                                                      np.ndarray]], int]:
-    """`lengyel_tangents` a block of corners at a time: (the blocks, as (lo, hi, tangent, w,
-    valid) of corners lo:hi in order, and the welded vertex count). Why: a caller that turns
-    each block into its own output right away never holds the whole-mesh float64 tangents
-    (32 bytes a corner with w)."""
+    """Per-corner Lengyel tangents a block of corners at a time: (the blocks, as (lo, hi,
+    tangent, w, valid) of corners lo:hi in order, and the welded vertex count); see the module
+    docstring for shapes and convention. Why blocks: a caller that turns each into its own
+    output right away never holds the whole-mesh float64 tangents (32 bytes a corner with w).
+
+    With `corners` (C,), positions and uvs are per source vertex and corner i reads row
+    corners[i] (normals row normal_corners[i], by default corners[i]): the same result as
+    the per-corner rows gathered, without their 32 bytes a corner.
+    """
     p = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
     uv = np.asarray(uvs, dtype=np.float32).reshape(-1, 2)
