@@ -642,7 +642,8 @@ def test_refused_file_read_goes_through_the_bounce_buffer(device: Device, tmp_pa
 def test_loads_reuse_the_pooled_scratch_and_build_storage(device: Device,
                                                           tmp_path: Path) -> None:
     """A second identical load allocates the scratch (and, with COMPACT copies, the build
-    storage) no more, and traces the same."""
+    storage) no more, nor, uploading by DMA, the pinned staging slots it finds pooled; and it
+    traces the same."""
     tables, _ = _mixed_scene()
     scene = _write(tmp_path, "pool", tables)
     for opts in ({}, {"compact_below": 2.0}):
@@ -650,6 +651,10 @@ def test_loads_reuse_the_pooled_scratch_and_build_storage(device: Device,
         first = device.load(scene, **opts)
         second = device.load(scene, **opts)
         saved = 2 if first.stats["compacted"] else 1  # uncompacted BLASes keep their storage
+        # Slots the first load pinned, less any the second added (its workers may take more
+        # lanes at once); 0 on a mapped upload.
+        slot = staging.SLOT_BYTES
+        saved += (2 * first.stats["pinned_bytes"] - second.stats["pinned_bytes"]) // slot
         assert second.stats["allocs"] == first.stats["allocs"] - saved, opts
         o, d, r1 = _trace_mixed(first, scene)
         r2 = second.trace(o, d)
