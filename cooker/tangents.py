@@ -88,9 +88,9 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray, method: str,
                      corners: np.ndarray | None, normal_corners: np.ndarray | None
                      ) -> tuple[np.ndarray, TangentStats]:
     normal_rows = corners if normal_corners is None else normal_corners
+    c = np.asarray(p).reshape(-1, 3).shape[0] if corners is None else np.asarray(corners).size
     if method == "mikktspace":
         r = mikktspace.generate(p, n, uv, corners=corners, normal_corners=normal_corners)
-        c = r.tangent.shape[0]
         # glTF's w is the negated raw sign
         blocks: Iterable[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = [
             (0, c, r.tangent, r.orient, r.valid)]
@@ -98,8 +98,6 @@ def _corner_tangents(p: np.ndarray, n: np.ndarray, uv: np.ndarray, method: str,
                      zero_uv_area_triangles=r.group_with_any_triangles, groups=r.groups,
                      ordered_groups=r.ordered_groups, split_corners=r.split_corners)
     elif method == "fast":
-        rows = corners if corners is not None else normal_corners
-        c = np.asarray(p).reshape(-1, 3).shape[0] if rows is None else np.asarray(rows).size
         # A block at a time into `out`: the float64 tangents are never whole-mesh.
         lengyel, n_vertices = lengyel_tangent_blocks(p, n, uv, corners, normal_corners)
         blocks = ((lo, hi, xyz, w < 0.0, ok) for lo, hi, xyz, w, ok in lengyel)
